@@ -1,0 +1,12 @@
+//! Data: the VR-Folding on-disk format, the frame/video types, sampling, splits and noise.
+//!
+//! Data flows one way: a [`vrfolding::Dataset`] (real or generated) yields [`Frame`]s, [`sample`] turns them into
+//! model inputs, models predict, and [`crate::metrics`] scores the predictions.
+
+pub mod category;
+pub mod sample;
+pub mod vrfolding;
+pub mod zarr;
+
+pub use category::{Category, Task};
+

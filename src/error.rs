@@ -1,0 +1,78 @@
+//! The crate's error type. Every fallible public function returns [`Result`].
+
+use std::path::PathBuf;
+
+/// Everything that can go wrong in gaptdar, each variant naming its cause (and the path, where there is one).
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// An I/O error while reading or writing `path`.
+    #[error("I/O error at {path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// `path` is not a VR-Folding category root (no `.zgroup` with a `samples/` group).
+    #[error("not a VR-Folding root: {path} ({reason})")]
+    NotVrFoldingRoot { path: PathBuf, reason: String },
+    /// A required zarr array or group is absent.
+    #[error("missing zarr {kind} at {path}")]
+    Missing { kind: &'static str, path: PathBuf },
+    /// Zarr metadata (`.zarray`, `.zgroup`, `.zattrs`) that cannot be parsed or is inconsistent.
+    #[error("invalid zarr metadata at {path}: {reason}")]
+    InvalidMetadata { path: PathBuf, reason: String },
+    /// An array whose dtype is not the one the format prescribes.
+    #[error("wrong dtype at {path}: expected {expected}, found {found}")]
+    WrongDtype {
+        path: PathBuf,
+        expected: String,
+        found: String,
+    },
+    /// An array whose shape is not the one the format prescribes.
+    #[error("wrong shape at {path}: expected {expected}, found {found:?}")]
+    WrongShape {
+        path: PathBuf,
+        expected: String,
+        found: Vec<usize>,
+    },
+    /// A compressor or filter the reader does not implement.
+    #[error("unsupported codec at {path}: {codec}")]
+    UnsupportedCodec { path: PathBuf, codec: String },
+    /// A chunk whose bytes are truncated or do not decode.
+    #[error("corrupt chunk {path}: {reason}")]
+    CorruptChunk { path: PathBuf, reason: String },
+    /// A sample key that does not follow `<inst5>_<Cat>_<video6>_<frame6>`.
+    #[error("bad sample key {key:?}: {reason}")]
+    BadSampleKey { key: String, reason: String },
+    /// A category name that is none of Shirt/Tshirt, Pants/Trousers, Top, Skirt.
+    #[error("unknown garment category {0:?} (expected one of shirt, pants, top, skirt)")]
+    UnknownCategory(String),
+    /// Input data that cannot be processed (empty or non-finite point cloud, mismatched lengths, ...).
+    #[error("invalid input: {0}")]
+    InvalidInput(String),
+    /// A model config that does not match its weights or is malformed.
+    #[error("config error: {0}")]
+    Config(String),
+    /// An error from candle.
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    /// A JSON (de)serialisation error outside zarr metadata.
+    #[error("json error: {0}")]
+    Json(#[from] serde_json::Error),
+}
+
+/// `std::result::Result` with [`Error`].
+pub type Result<T> = std::result::Result<T, Error>;
+
+impl Error {
+    /// Wraps an I/O error with the path it concerns.
+    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Error::Io {
+            path: path.into(),
+            source,
+        }
+    }
+    pub(crate) fn invalid(msg: impl Into<String>) -> Self {
+        Error::InvalidInput(msg.into())
+    }
+}

@@ -41,6 +41,9 @@ pub enum Error {
     /// A chunk whose bytes are truncated or do not decode.
     #[error("corrupt chunk {path}: {reason}")]
     CorruptChunk { path: PathBuf, reason: String },
+    /// Arrays that disagree with each other (lengths, indices out of range, ...).
+    #[error("inconsistent data at {path}: {reason}")]
+    Inconsistent { path: PathBuf, reason: String },
     /// A sample key that does not follow `<inst5>_<Cat>_<video6>_<frame6>`.
     #[error("bad sample key {key:?}: {reason}")]
     BadSampleKey { key: String, reason: String },

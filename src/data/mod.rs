@@ -5,8 +5,10 @@
 
 pub mod category;
 pub mod sample;
+pub mod split;
 pub mod vrfolding;
 pub mod zarr;
 
 pub use category::{Category, Task};
-
+pub use split::Split;
+pub use vrfolding::{Aabb, Dataset, Frame, HandPose, Mesh, SampleAttrs, Video, Writer};

@@ -6,6 +6,7 @@
 
 pub mod data;
 pub mod error;
+pub mod geom;
 pub mod metrics;
 
 pub use error::{Error, Result};

@@ -1,1 +1,187 @@
-//! (in progress)
+//! The tracking metrics exactly as GarmentTracking's `eval_tracking.py` computes them.
+//!
+//! All functions take and return metres; [`Summary`] reports centimetres, as the papers' tables do.
+//! - [`d_nocs`]: predicted and GT NOCS mapped to metres with the category's canonical box,
+//!   `p_m = (p − 0.5)·L + c` (`L` the box's longest edge, `c` its centre), then the mean per-point L2 distance.
+//! - [`d_chamfer`]: `½ (mean_x min_y ‖x−y‖ + mean_y min_x ‖x−y‖)`, unsquared, in task space, over the mesh query
+//!   points.
+//! - [`d_corr`]: mean over index-aligned query points of `‖pred_j − gt_j‖`.
+//! - [`accuracy`]: `A@t` = the fraction of frames with `D_corr ≤ t` (inclusive); a NaN frame stays in the
+//!   denominator, so it counts as a failure. Means over frames skip NaN (pandas' default).
+//!
+//! ```
+//! use gaptdar::metrics::{d_corr, accuracy};
+//! let pred = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]];
+//! let gt = [[0.0, 0.03, 0.0], [1.0, 0.0, 0.04]];
+//! assert!((d_corr(&pred, &gt).unwrap() - 0.035).abs() < 1e-7);
+//! assert_eq!(accuracy(&[0.02, 0.03, 0.2, f64::NAN], 0.03), 0.5);
+//! ```
+
+use crate::data::Aabb;
+use crate::geom::knn::{dist, NearestNeighbors};
+use crate::{Error, Result};
+use std::collections::BTreeMap;
+
+/// The A@t thresholds of GarmentTracking's evaluation, metres.
+pub const ACCURACY_THRESHOLDS_M: [f64; 5] = [0.03, 0.05, 0.08, 0.10, 0.15];
+
+fn same_len(a: usize, b: usize, what: &str) -> Result<()> {
+    if a != b {
+        return Err(Error::invalid(format!(
+            "{what}: {a} predictions for {b} ground-truth points"
+        )));
+    }
+    if a == 0 {
+        return Err(Error::invalid(format!("{what}: no points")));
+    }
+    Ok(())
+}
+
+/// Maps NOCS in [0,1]³ to the category's canonical metric frame: `(p − 0.5)·L + c`.
+pub fn nocs_to_metric(p: [f32; 3], aabb: &Aabb) -> [f64; 3] {
+    let edge = (0..3)
+        .map(|k| f64::from(aabb[1][k]) - f64::from(aabb[0][k]))
+        .fold(f64::MIN, f64::max);
+    std::array::from_fn(|k| {
+        let c = (f64::from(aabb[0][k]) + f64::from(aabb[1][k])) / 2.0;
+        (f64::from(p[k]) - 0.5) * edge + c
+    })
+}
+
+/// D_nocs in metres: the mean distance between predicted and GT NOCS after mapping both to metres.
+pub fn d_nocs(pred: &[[f32; 3]], gt: &[[f32; 3]], aabb: &Aabb) -> Result<f64> {
+    same_len(pred.len(), gt.len(), "D_nocs")?;
+    let sum: f64 = pred
+        .iter()
+        .zip(gt)
+        .map(|(p, g)| {
+            let (a, b) = (nocs_to_metric(*p, aabb), nocs_to_metric(*g, aabb));
+            (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>().sqrt()
+        })
+        .sum();
+    Ok(sum / pred.len() as f64)
+}
+
+/// D_corr in metres: mean distance between index-aligned predicted and GT query positions.
+pub fn d_corr(pred: &[[f32; 3]], gt: &[[f32; 3]]) -> Result<f64> {
+    same_len(pred.len(), gt.len(), "D_corr")?;
+    Ok(pred.iter().zip(gt).map(|(p, g)| dist(*p, *g)).sum::<f64>() / pred.len() as f64)
+}
+
+/// D_chamf in metres: the symmetric, unsquared Chamfer distance (average of the two directional means).
+///
+/// A prediction with a non-finite point has no meaningful nearest neighbours: the result is NaN, which the
+/// aggregate treats as a failed frame, as the Python evaluation does.
+pub fn d_chamfer(pred: &[[f32; 3]], gt: &[[f32; 3]]) -> Result<f64> {
+    if pred.is_empty() || gt.is_empty() {
+        return Err(Error::invalid("D_chamf: empty point set"));
+    }
+    if pred.iter().flatten().any(|x| !x.is_finite()) {
+        return Ok(f64::NAN);
+    }
+    let directed = |from: &[[f32; 3]], to: &[[f32; 3]]| -> Result<f64> {
+        let nn = NearestNeighbors::new(to)?;
+        Ok(from
+            .iter()
+            .map(|&p| dist(p, nn.points()[nn.nearest(p).0]))
+            .sum::<f64>()
+            / from.len() as f64)
+    };
+    Ok(0.5 * (directed(pred, gt)? + directed(gt, pred)?))
+}
+
+/// A@t: the fraction of frames whose `D_corr ≤ t`; NaN frames count as failures.
+pub fn accuracy(d_corr_per_frame: &[f64], t: f64) -> f64 {
+    if d_corr_per_frame.is_empty() {
+        return f64::NAN;
+    }
+    d_corr_per_frame.iter().filter(|&&d| d <= t).count() as f64 / d_corr_per_frame.len() as f64
+}
+
+/// The metrics of one tracked frame, metres.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct FrameRecord {
+    /// The sample key of the frame the prediction is for.
+    pub key: String,
+    pub d_nocs: f64,
+    pub d_chamf: f64,
+    pub d_corr: f64,
+}
+
+impl FrameRecord {
+    /// Computes all three metrics for one frame: point NOCS (pred, GT), and mesh query positions (pred, GT).
+    pub fn compute(
+        key: impl Into<String>,
+        pred_nocs: &[[f32; 3]],
+        gt_nocs: &[[f32; 3]],
+        pred_points: &[[f32; 3]],
+        gt_points: &[[f32; 3]],
+        aabb: &Aabb,
+    ) -> Result<FrameRecord> {
+        Ok(FrameRecord {
+            key: key.into(),
+            d_nocs: d_nocs(pred_nocs, gt_nocs, aabb)?,
+            d_chamf: d_chamfer(pred_points, gt_points)?,
+            d_corr: d_corr(pred_points, gt_points)?,
+        })
+    }
+}
+
+/// Means over frames (NaN skipped) and accuracies, in centimetres, as the papers report them.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Summary {
+    pub frames: usize,
+    /// Frames with a NaN metric.
+    pub nan_frames: usize,
+    pub d_nocs_cm: f64,
+    pub d_chamf_cm: f64,
+    pub d_corr_cm: f64,
+    /// `"A@3cm"` → fraction of frames, for each of [`ACCURACY_THRESHOLDS_M`].
+    pub accuracy: BTreeMap<String, f64>,
+}
+
+fn nan_mean(v: impl Iterator<Item = f64>) -> f64 {
+    let (s, n) = v
+        .filter(|x| !x.is_nan())
+        .fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
+    if n == 0 {
+        f64::NAN
+    } else {
+        s / n as f64
+    }
+}
+
+/// Per-frame records and their summary; serialises to the JSON that `eval` writes.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Report {
+    pub summary: Summary,
+    pub records: Vec<FrameRecord>,
+}
+
+impl Report {
+    /// Summarises records as `eval_tracking.py` does.
+    pub fn new(records: Vec<FrameRecord>) -> Report {
+        let corr: Vec<f64> = records.iter().map(|r| r.d_corr).collect();
+        let accuracy = ACCURACY_THRESHOLDS_M
+            .iter()
+            .map(|&t| (format!("A@{}cm", (t * 100.0).round()), accuracy(&corr, t)))
+            .collect();
+        let summary = Summary {
+            frames: records.len(),
+            nan_frames: records
+                .iter()
+                .filter(|r| r.d_nocs.is_nan() || r.d_chamf.is_nan() || r.d_corr.is_nan())
+                .count(),
+            d_nocs_cm: 100.0 * nan_mean(records.iter().map(|r| r.d_nocs)),
+            d_chamf_cm: 100.0 * nan_mean(records.iter().map(|r| r.d_chamf)),
+            d_corr_cm: 100.0 * nan_mean(records.iter().map(|r| r.d_corr)),
+            accuracy,
+        };
+        Report { summary, records }
+    }
+
+    /// The report as pretty JSON (NaN written as `null`, since JSON has no NaN).
+    pub fn to_json(&self) -> Result<String> {
+        Ok(serde_json::to_string_pretty(self)?)
+    }
+}

@@ -1,0 +1,73 @@
+//! Exact nearest-neighbour queries over 3D point sets (a thin layer over `kiddo`'s k-d tree).
+
+use crate::{Error, Result};
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+
+/// A k-d tree over a fixed point set, answering exact nearest-neighbour queries.
+///
+/// ```
+/// use gaptdar::geom::knn::NearestNeighbors;
+/// let nn = NearestNeighbors::new(&[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]).unwrap();
+/// let (i, d) = nn.nearest([0.9, 0.1, 0.0]);
+/// assert_eq!(i, 1);
+/// assert!((d - 0.02f32.sqrt()).abs() < 1e-6);
+/// ```
+pub struct NearestNeighbors {
+    tree: ImmutableKdTree<f32, 3>,
+    points: Vec<[f32; 3]>,
+}
+
+/// Fails with a clear error on an empty or non-finite point set.
+pub fn check_points(points: &[[f32; 3]], what: &str) -> Result<()> {
+    if points.is_empty() {
+        return Err(Error::invalid(format!("{what}: empty point set")));
+    }
+    if let Some(i) = points.iter().position(|p| !p.iter().all(|x| x.is_finite())) {
+        return Err(Error::invalid(format!(
+            "{what}: point {i} is not finite ({:?})",
+            points[i]
+        )));
+    }
+    Ok(())
+}
+
+impl NearestNeighbors {
+    /// Builds the tree; the points must be non-empty and finite.
+    pub fn new(points: &[[f32; 3]]) -> Result<Self> {
+        check_points(points, "nearest-neighbour index")?;
+        let tree = ImmutableKdTree::new_from_slice(points)
+            .map_err(|e| Error::invalid(format!("cannot build k-d tree: {e:?}")))?;
+        Ok(NearestNeighbors {
+            tree,
+            points: points.to_vec(),
+        })
+    }
+
+    /// Index of the nearest point to `q` and the (unsquared, Euclidean) distance to it, computed in f64 from the
+    /// coordinates so ties and rounding do not depend on the tree.
+    pub fn nearest(&self, q: [f32; 3]) -> (usize, f32) {
+        let r = self
+            .tree
+            .query(&q)
+            .nearest_one::<SquaredEuclidean<f32>>()
+            .execute();
+        let i = r.item as usize;
+        (i, dist(self.points[i], q) as f32)
+    }
+
+    /// The indexed points.
+    pub fn points(&self) -> &[[f32; 3]] {
+        &self.points
+    }
+}
+
+/// Euclidean distance in f64.
+pub fn dist(a: [f32; 3], b: [f32; 3]) -> f64 {
+    (0..3)
+        .map(|k| {
+            let d = f64::from(a[k]) - f64::from(b[k]);
+            d * d
+        })
+        .sum::<f64>()
+        .sqrt()
+}

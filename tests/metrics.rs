@@ -1,5 +1,8 @@
 //! The metrics against hand-computed values.
 
+// Axis loops index several arrays at once; iterators would hide that.
+#![allow(clippy::needless_range_loop)]
+
 use gaptdar::metrics::*;
 
 const AABB: [[f32; 3]; 2] = [[-0.3, -0.05, -0.35], [0.3, 0.05, 0.35]];

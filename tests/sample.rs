@@ -1,5 +1,8 @@
 //! Sampling, augmentation, noise and frame-keep: properties against direct computation.
 
+// Axis loops index several arrays at once; iterators would hide that.
+#![allow(clippy::needless_range_loop)]
+
 use gaptdar::data::sample::*;
 use gaptdar::data::Dataset;
 use std::path::PathBuf;

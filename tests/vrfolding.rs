@@ -1,6 +1,9 @@
 //! The VR-Folding reader against ../shared/fixtures/vrfolding (written by zarr-python in the real layout), and the
 //! writer → reader round trip.
 
+// Axis loops index several arrays at once; iterators would hide that.
+#![allow(clippy::needless_range_loop)]
+
 use gaptdar::data::vrfolding::{interval_ids, parse_sample_key, sample_key, Video};
 use gaptdar::data::{Category, Dataset, Split, Writer};
 use gaptdar::Error;

@@ -104,7 +104,7 @@ impl SurfaceSamples {
             );
             cum.push(total);
         }
-        if !(total > 0.0) {
+        if total.is_nan() || total <= 0.0 {
             return Err(Error::invalid("surface sampling: the mesh has no area"));
         }
         let mut r = rng(seed);

@@ -574,7 +574,7 @@ fn byte_unshuffle(src: &[u8], dest: &mut [u8], typesize: usize) {
 fn bitshuffled_elements(bsize: usize, typesize: usize, version: u8) -> usize {
     let n = bsize / typesize;
     if version <= 2 {
-        if n % 8 == 0 {
+        if n.is_multiple_of(8) {
             n
         } else {
             0

@@ -53,6 +53,27 @@ pub enum Error {
     /// Input data that cannot be processed (empty or non-finite point cloud, mismatched lengths, ...).
     #[error("invalid input: {0}")]
     InvalidInput(String),
+    /// No checkpoint of that name in any searched place.
+    #[error("checkpoint {name:?} not found; looked in: {}", searched.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", "))]
+    CheckpointNotFound {
+        name: String,
+        searched: Vec<PathBuf>,
+    },
+    /// A checkpoint folder lacking one of its files.
+    #[error("checkpoint {dir} has no {file}")]
+    CheckpointFileMissing { dir: PathBuf, file: &'static str },
+    /// Weights that do not match the model the config describes.
+    #[error("weights {path} do not match the config: missing {missing:?}, unexpected {unexpected:?}, mis-shaped {mis_shaped:?}")]
+    WeightsMismatch {
+        path: PathBuf,
+        missing: Vec<String>,
+        unexpected: Vec<String>,
+        /// `(name, expected shape, found shape)`.
+        mis_shaped: Vec<(String, Vec<usize>, Vec<usize>)>,
+    },
+    /// A safetensors file that cannot be parsed.
+    #[error("corrupt safetensors file {path}: {reason}")]
+    CorruptWeights { path: PathBuf, reason: String },
     /// A model config that does not match its weights or is malformed.
     #[error("config error: {0}")]
     Config(String),

@@ -7,6 +7,7 @@
 pub mod data;
 pub mod error;
 pub mod geom;
+pub mod hub;
 pub mod metrics;
 
 pub use error::{Error, Result};

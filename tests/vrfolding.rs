@@ -397,3 +397,30 @@ fn instance_volume_reads() {
     assert_eq!(a.shape(), [128, 128, 128]);
     assert!(a.to_f32().unwrap().iter().all(|x| x.is_finite()));
 }
+
+#[test]
+fn open_is_lazy_on_a_large_root() {
+    // 10 000 samples (100 000 in docs/benchmarks.md) with attrs but no arrays: open lists keys and attrs only, so it succeeds, and a frame's
+    // arrays are read on demand (here: absent, so reading one is a typed error).
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("Tshirt");
+    let mut w = Writer::create(&root, [[0.0; 3], [1.0; 3]]).unwrap();
+    let n = 10_000u32;
+    for i in 0..n {
+        let key = sample_key(i / 100, Category::Shirt, i / 50, i % 50);
+        let attrs = gaptdar::data::SampleAttrs::new(&key, i / 50, i / 100, "g", 1.0);
+        gaptdar::data::zarr::write_group(&root.join("samples").join(&key), Some(&attrs.0)).unwrap();
+    }
+    w.finish().unwrap();
+    let t = std::time::Instant::now();
+    let ds = Dataset::open(&root).unwrap();
+    eprintln!("opened {} samples in {:?}", ds.len(), t.elapsed());
+    assert_eq!(ds.len(), n as usize);
+    assert_eq!(ds.videos().len(), (n / 50) as usize);
+    assert_eq!(ds.instances().len(), (n / 100) as usize);
+    let [train, val, test] =
+        [Split::Train, Split::Val, Split::Test].map(|s| ds.split_instances(s).len());
+    assert_eq!((train, val, test), (80, 10, 10));
+    let e = ds.read_frame(0).unwrap_err();
+    assert!(matches!(e, Error::Missing { .. }), "{e}");
+}

@@ -404,7 +404,7 @@ fn open_is_lazy_on_a_large_root() {
     // arrays are read on demand (here: absent, so reading one is a typed error).
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path().join("Tshirt");
-    let mut w = Writer::create(&root, [[0.0; 3], [1.0; 3]]).unwrap();
+    let w = Writer::create(&root, [[0.0; 3], [1.0; 3]]).unwrap();
     let n = 10_000u32;
     for i in 0..n {
         let key = sample_key(i / 100, Category::Shirt, i / 50, i % 50);

@@ -68,12 +68,14 @@ impl DType {
 
     /// Parses a numpy type string; returns the type and whether its bytes are big-endian.
     fn parse(s: &str) -> Option<(DType, bool)> {
-        let (order, kind) = s.split_at(s.len().min(1));
-        let big = match order {
-            "<" | "|" | "=" => false,
-            ">" => true,
+        // Split after the first character, not the first byte: the string is untrusted (a fuzzer found that).
+        let mut chars = s.chars();
+        let big = match chars.next()? {
+            '<' | '|' | '=' => false,
+            '>' => true,
             _ => return None,
         };
+        let kind = chars.as_str();
         let dtype = match kind {
             "b1" => DType::Bool,
             "u1" => DType::U8,
@@ -1143,8 +1145,56 @@ pub fn write_array<T: Element>(path: &Path, shape: &[usize], values: &[T]) -> Re
     std::fs::write(&chunk, frame).map_err(|e| Error::io(&chunk, e))
 }
 
+/// The fuzz target's body (`fuzz/fuzz_targets/zarr_decode.rs`), here so `tests/fuzz_regressions.rs` replays
+/// every input the fuzzer ever flagged. Byte 0 picks a mode. Mode 0: a little-endian u16 length, that many bytes
+/// of `.zarray` JSON, the rest is every chunk's content. Other modes: a fixed, realistic `.zarray` (as
+/// VR-Folding stores them) with the rest of the input as its one chunk, so the fuzzer spends its time in the
+/// codecs. Returns whether the input decoded.
+#[doc(hidden)]
+pub fn fuzz_decode(data: &[u8]) -> bool {
+    const METAS: [&str; 6] = [
+        r#"{"chunks":[64,3],"compressor":{"blocksize":0,"clevel":6,"cname":"zstd","id":"blosc","shuffle":2},"dtype":"<f2","fill_value":0.0,"filters":null,"order":"C","shape":[64,3],"zarr_format":2}"#,
+        r#"{"chunks":[64,3],"compressor":{"blocksize":0,"clevel":5,"cname":"lz4","id":"blosc","shuffle":1},"dtype":"<f4","fill_value":0.0,"filters":null,"order":"C","shape":[100,3],"zarr_format":2}"#,
+        r#"{"chunks":[50],"compressor":{"id":"zstd","level":3},"dtype":"<i8","fill_value":0,"filters":null,"order":"C","shape":[50],"zarr_format":2}"#,
+        r#"{"chunks":[7,4],"compressor":{"id":"zlib","level":5},"dtype":">u2","fill_value":0,"filters":null,"order":"F","shape":[9,4],"zarr_format":2}"#,
+        r#"{"chunks":[20],"compressor":{"id":"lz4"},"dtype":"|u1","fill_value":0,"filters":null,"order":"C","shape":[20],"zarr_format":2}"#,
+        r#"{"chunks":[33],"compressor":{"id":"gzip","level":5},"dtype":"<f8","fill_value":"NaN","filters":null,"order":"C","shape":[33],"zarr_format":2}"#,
+    ];
+    let Some((&mode, rest)) = data.split_first() else {
+        return false;
+    };
+    let path = Path::new("fuzz/array");
+    let (json, chunk): (&[u8], &[u8]) = if mode == 0 {
+        if rest.len() < 2 {
+            return false;
+        }
+        let n = usize::from(u16::from_le_bytes([rest[0], rest[1]])).min(rest.len() - 2);
+        (&rest[2..2 + n], &rest[2 + n..])
+    } else {
+        (METAS[usize::from(mode) % METAS.len()].as_bytes(), rest)
+    };
+    let Ok(meta) = ArrayMeta::parse(json, path) else {
+        return false;
+    };
+    // Bound the work a hostile header can ask for (the decoder itself refuses chunks over 2 GiB).
+    if meta.len().saturating_mul(meta.dtype.size()) > 1 << 24 || meta.chunk_bytes() > 1 << 24 {
+        return false;
+    }
+    assemble(&meta, path, |_| Ok(Some(chunk.to_vec()))).is_ok()
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn dtype_strings_are_untrusted() {
+        // The fuzzer's first find: a multi-byte first character.
+        assert!(super::DType::parse("\u{8a}8").is_none());
+        assert!(super::DType::parse("8\u{8a}").is_none());
+        assert!(super::DType::parse("").is_none());
+        assert_eq!(super::DType::parse(">f8"), Some((super::DType::F64, true)));
+        assert_eq!(super::DType::parse("|u1"), Some((super::DType::U8, false)));
+    }
+
     use super::*;
 
     #[test]

@@ -9,5 +9,6 @@ pub mod error;
 pub mod geom;
 pub mod hub;
 pub mod metrics;
+pub mod track;
 
 pub use error::{Error, Result};

@@ -1,0 +1,265 @@
+//! The tracking loop's protocol: which frames, what the tracker sees, what is carried, how it is scored.
+
+use gaptdar::data::{Dataset, Writer};
+use gaptdar::track::*;
+use gaptdar::Error;
+use std::path::PathBuf;
+
+fn fixture() -> Dataset {
+    Dataset::open(
+        PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("../shared/fixtures/vrfolding/vr_folding_mini.zarr/Tshirt"),
+    )
+    .unwrap()
+}
+
+fn opts() -> TrackOptions {
+    TrackOptions {
+        num_points: 500,
+        num_mesh_queries: 300,
+        ..TrackOptions::default()
+    }
+}
+
+/// Records what it was shown; predicts a fixed shift of the inputs and "refines" the queries by a fixed shift.
+/// (previous NOCS, mesh NOCS, points, refine flag) of one step.
+type Seen = (Vec<[f32; 3]>, Vec<[f32; 3]>, Vec<[f32; 3]>, bool);
+
+#[derive(Default)]
+struct Recorder {
+    seen: Vec<Seen>,
+    outputs: Vec<Prediction>,
+}
+
+impl PoseTracker for Recorder {
+    fn name(&self) -> &str {
+        "recorder"
+    }
+    fn step(&mut self, obs: &Observation) -> gaptdar::Result<Prediction> {
+        self.seen.push((
+            obs.prev_nocs.to_vec(),
+            obs.mesh_nocs.to_vec(),
+            obs.points.to_vec(),
+            obs.refine_mesh,
+        ));
+        let p = Prediction {
+            nocs: obs.points.iter().map(|p| [p[0] + 0.5, 0.5, 0.5]).collect(),
+            mesh_points: obs.mesh_nocs.iter().map(|q| [q[0], q[1], 0.0]).collect(),
+            refined_mesh_nocs: Some(
+                obs.mesh_nocs
+                    .iter()
+                    .map(|q| [q[0] + 0.01, q[1], q[2]])
+                    .collect(),
+            ),
+        };
+        self.outputs.push(p.clone());
+        Ok(p)
+    }
+}
+
+#[test]
+fn visits_grip_interval_frames_and_carries_predictions() {
+    let ds = fixture();
+    let mut rec = Recorder::default();
+    let o = TrackOptions {
+        max_refine_mesh_step: 1,
+        ..opts()
+    };
+    let run = track_video(&ds, &ds.videos()[0], &mut rec, &o).unwrap();
+    // Video 000000: frame 0 is outside the interval; frames 5, 10, 15 are tracked → 2 steps.
+    let keys: Vec<&str> = run.records.iter().map(|r| r.key.as_str()).collect();
+    assert_eq!(
+        keys,
+        ["00001_Tshirt_000000_000010", "00001_Tshirt_000000_000015"]
+    );
+    assert_eq!(run.first.key, "00001_Tshirt_000000_000005");
+    // Step 0 sees the first frame's GT NOCS (noise level 0); step 1 sees step 0's predictions.
+    assert_eq!(rec.seen[0].0, run.first.gt_nocs);
+    assert_eq!(rec.seen[1].0, rec.outputs[0].nocs);
+    // Refinement is carried for max_refine_mesh_step = 1 step only.
+    assert!(rec.seen[0].3 && !rec.seen[1].3);
+    assert_eq!(
+        &rec.seen[1].1,
+        rec.outputs[0].refined_mesh_nocs.as_ref().unwrap()
+    );
+    assert_eq!(
+        run.frames[1].mesh_nocs,
+        *rec.outputs[1].refined_mesh_nocs.as_ref().unwrap()
+    );
+    // The inputs are the frames' sampled garment points.
+    assert_eq!(rec.seen[0].2.len(), 500);
+    assert_eq!(rec.seen[0].2, run.frames[0].input.points);
+    // Same seed, same run.
+    let mut rec2 = Recorder::default();
+    let run2 = track_video(&ds, &ds.videos()[0], &mut rec2, &o).unwrap();
+    assert_eq!(run.records, run2.records);
+}
+
+#[test]
+fn nn_baseline_scores_under_both_gt_protocols() {
+    // The NN baseline on frames 0→... of video 000001 (two frames, both gripped): metrics are finite and the two
+    // GT protocols measure the same predictions within the sampling density.
+    let ds = fixture();
+    let mut t = NearestNeighborTracker;
+    let near = track_video(&ds, &ds.videos()[1], &mut t, &opts()).unwrap();
+    let exact = track_video(
+        &ds,
+        &ds.videos()[1],
+        &mut t,
+        &TrackOptions {
+            gt: GtCorrespondence::Exact,
+            ..opts()
+        },
+    )
+    .unwrap();
+    assert_eq!(near.records.len(), 1);
+    let (n, e) = (&near.records[0], &exact.records[0]);
+    assert!(n.d_corr.is_finite() && e.d_corr.is_finite() && n.d_nocs.is_finite());
+    assert_eq!(n.d_nocs, e.d_nocs);
+    assert!(
+        (n.d_corr - e.d_corr).abs() < 0.02,
+        "{} vs {}",
+        n.d_corr,
+        e.d_corr
+    );
+    // The baseline is a real tracker: its NOCS error on this slow sheet is small (< 3 cm).
+    assert!(n.d_nocs < 0.03, "{}", n.d_nocs);
+    assert!(near.fps() > 0.0);
+}
+
+#[test]
+fn noise_and_frame_keep_are_options() {
+    let ds = fixture();
+    let mut rec = Recorder::default();
+    let run = track_video(
+        &ds,
+        &ds.videos()[0],
+        &mut rec,
+        &TrackOptions {
+            noise_level: 2,
+            ..opts()
+        },
+    )
+    .unwrap();
+    assert_ne!(
+        rec.seen[0].0, run.first.gt_nocs,
+        "level 2 noise changes the first-frame NOCS"
+    );
+    // Keeping half of 3 frames keeps 2 (first and last): one step, scored on the last frame.
+    let mut rec = Recorder::default();
+    let run = track_video(
+        &ds,
+        &ds.videos()[0],
+        &mut rec,
+        &TrackOptions {
+            frame_keep: 0.5,
+            ..opts()
+        },
+    )
+    .unwrap();
+    assert_eq!(run.records.len(), 1);
+    assert_eq!(run.records[0].key, "00001_Tshirt_000000_000015");
+    assert!(track_video(
+        &ds,
+        &ds.videos()[0],
+        &mut rec,
+        &TrackOptions {
+            noise_level: 7,
+            ..opts()
+        }
+    )
+    .is_err());
+}
+
+struct Broken;
+impl PoseTracker for Broken {
+    fn name(&self) -> &str {
+        "broken"
+    }
+    fn step(&mut self, obs: &Observation) -> gaptdar::Result<Prediction> {
+        Ok(Prediction {
+            nocs: vec![[0.5; 3]; obs.points.len() - 1],
+            ..Default::default()
+        })
+    }
+}
+
+#[test]
+fn bad_predictions_and_bad_frames_are_typed_errors() {
+    let ds = fixture();
+    let e = track_video(&ds, &ds.videos()[0], &mut Broken, &opts()).unwrap_err();
+    assert!(
+        matches!(e, Error::InvalidInput(ref m) if m.contains("broken")),
+        "{e}"
+    );
+    // A frame whose points are NaN, and one with no garment points.
+    for damage in ["nan", "empty"] {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().join("Tshirt");
+        let mut w = Writer::create(&root, ds.canonical_aabb()).unwrap();
+        for i in 0..ds.len() {
+            let mut f = ds.read_frame(i).unwrap();
+            if i == 2 {
+                match damage {
+                    "nan" => f.points[7] = [f32::NAN, 0.0, 0.0],
+                    _ => f.cls.iter_mut().for_each(|c| *c = 1),
+                }
+            }
+            w.write_frame(&f).unwrap();
+        }
+        w.finish().unwrap();
+        let bad = Dataset::open(&root).unwrap();
+        let e =
+            track_video(&bad, &bad.videos()[0], &mut NearestNeighborTracker, &opts()).unwrap_err();
+        let msg = e.to_string();
+        assert!(
+            matches!(e, Error::InvalidInput(_)) && msg.contains("00001_Tshirt_000000_000010"),
+            "{msg}"
+        );
+        assert!(
+            msg.contains(if damage == "nan" {
+                "not finite"
+            } else {
+                "no garment points"
+            }),
+            "{msg}"
+        );
+    }
+}
+
+#[test]
+fn observation_validation() {
+    let p = [[0.0f32; 3]; 4];
+    let rgb = [[0.0f32; 3]; 4];
+    let ok = Observation {
+        step: 0,
+        points: &p,
+        rgb: &rgb,
+        prev_points: &p,
+        prev_rgb: &rgb,
+        prev_nocs: &p,
+        mesh_nocs: &p,
+        refine_mesh: false,
+    };
+    ok.validate().unwrap();
+    assert!(Observation {
+        points: &[],
+        rgb: &[],
+        ..ok
+    }
+    .validate()
+    .is_err());
+    assert!(Observation {
+        prev_nocs: &p[..3],
+        ..ok
+    }
+    .validate()
+    .is_err());
+    let nan = [[f32::NAN; 3]; 4];
+    assert!(Observation {
+        mesh_nocs: &nan,
+        ..ok
+    }
+    .validate()
+    .is_err());
+}

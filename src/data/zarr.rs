@@ -586,18 +586,29 @@ fn bitshuffled_elements(bsize: usize, typesize: usize, version: u8) -> usize {
     }
 }
 
-/// Bitshuffle (Masui et al.): bit row `8k + b` holds bit `b` of byte `k` of every element, LSB first.
+/// Transposes an 8×8 bit matrix held as 8 bytes (byte r = row r, bit c = column c), Hacker's Delight §7-3.
+fn transpose8(mut x: u64) -> u64 {
+    let mut t = (x ^ (x >> 7)) & 0x00AA_00AA_00AA_00AA;
+    x ^= t ^ (t << 7);
+    t = (x ^ (x >> 14)) & 0x0000_CCCC_0000_CCCC;
+    x ^= t ^ (t << 14);
+    t = (x ^ (x >> 28)) & 0x0000_0000_F0F0_F0F0;
+    x ^ t ^ (t << 28)
+}
+
+/// Bitshuffle (Masui et al.): bit row `8k + b` holds bit `b` of byte `k` of every element, LSB first. Eight
+/// elements × eight bit rows at a time are one 8×8 bit transpose.
 fn bit_shuffle(src: &[u8], dest: &mut [u8], typesize: usize, version: u8) {
     let n = bitshuffled_elements(src.len(), typesize, version);
     let row = n / 8;
-    dest[..n * typesize].fill(0);
-    for i in 0..n {
-        for k in 0..typesize {
-            let byte = src[i * typesize + k];
+    for k in 0..typesize {
+        for i8 in 0..row {
+            let x = (0..8).fold(0u64, |x, m| {
+                x | u64::from(src[(8 * i8 + m) * typesize + k]) << (8 * m)
+            });
+            let y = transpose8(x);
             for b in 0..8 {
-                if byte >> b & 1 != 0 {
-                    dest[(8 * k + b) * row + i / 8] |= 1 << (i % 8);
-                }
+                dest[(8 * k + b) * row + i8] = (y >> (8 * b)) as u8;
             }
         }
     }
@@ -607,19 +618,14 @@ fn bit_shuffle(src: &[u8], dest: &mut [u8], typesize: usize, version: u8) {
 fn bit_unshuffle(src: &[u8], dest: &mut [u8], typesize: usize, version: u8) {
     let n = bitshuffled_elements(src.len(), typesize, version);
     let row = n / 8;
-    dest[..n * typesize].fill(0);
     for k in 0..typesize {
-        for b in 0..8 {
-            let bits = &src[(8 * k + b) * row..(8 * k + b + 1) * row];
-            for (i8, &bit_byte) in bits.iter().enumerate() {
-                if bit_byte == 0 {
-                    continue;
-                }
-                for m in 0..8 {
-                    if bit_byte >> m & 1 != 0 {
-                        dest[(8 * i8 + m) * typesize + k] |= 1 << b;
-                    }
-                }
+        for i8 in 0..row {
+            let x = (0..8).fold(0u64, |x, b| {
+                x | u64::from(src[(8 * k + b) * row + i8]) << (8 * b)
+            });
+            let y = transpose8(x);
+            for m in 0..8 {
+                dest[(8 * i8 + m) * typesize + k] = (y >> (8 * m)) as u8;
             }
         }
     }

@@ -4,7 +4,7 @@
 //! Per video (tracking resets at a video's start and continues across its grip intervals):
 //! 1. the frames inside grip intervals are kept (optionally subsampled by a frame-keep ratio, keeping the first
 //!    and last, for the robustness study);
-//! 2. each frame's garment points are voxel-downsampled and sampled to a fixed count;
+//! 2. each frame's garment points are presampled, voxel-downsampled and sampled to a fixed count ([`sample_frame`]);
 //! 3. the first frame is the initialisation: its points carry their GT NOCS (noised at the chosen level), and the
 //!    canonical mesh is sampled to M surface queries (their NOCS mesh-scale-noised at that level);
 //! 4. each step k → k+1 hands the tracker an [`Observation`] and takes its [`Prediction`]: NOCS for frame k+1's
@@ -107,6 +107,8 @@ pub enum GtCorrespondence {
 /// Options of the tracking loop.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct TrackOptions {
+    /// Garment points drawn per frame before voxel downsampling (GarmentTracking: 8000).
+    pub num_presample: usize,
     /// Points per frame after voxel downsampling (paper: 4000).
     pub num_points: usize,
     /// Voxel edge of the downsampling, metres (GarmentTracking: 2.5 mm).
@@ -128,6 +130,7 @@ pub struct TrackOptions {
 impl Default for TrackOptions {
     fn default() -> Self {
         TrackOptions {
+            num_presample: 8000,
             num_points: 4000,
             voxel_size: 0.0025,
             num_mesh_queries: 6000,
@@ -150,8 +153,16 @@ pub struct SampledFrame {
     pub gt_nocs: Vec<[f32; 3]>,
 }
 
-/// Foreground filter → voxel-unique downsampling → `count` points (seeded), as GarmentTracking's dataset does.
-pub fn sample_frame(frame: &Frame, voxel: f32, count: usize, seed: u64) -> Result<SampledFrame> {
+/// GarmentTracking's per-frame input pipeline: garment points (cls 0) → `presample` of them at random → one
+/// per `voxel` cell → `count` at random (seeded). Where fewer than `count` cells are occupied, points repeat
+/// (GarmentTracking asserts instead; small synthetic frames need the padding).
+pub fn sample_frame(
+    frame: &Frame,
+    presample: usize,
+    voxel: f32,
+    count: usize,
+    seed: u64,
+) -> Result<SampledFrame> {
     let fg = frame.foreground();
     if fg.is_empty() {
         return Err(Error::invalid(format!(
@@ -159,11 +170,16 @@ pub fn sample_frame(frame: &Frame, voxel: f32, count: usize, seed: u64) -> Resul
             frame.key
         )));
     }
-    let pts: Vec<[f32; 3]> = fg.iter().map(|&i| frame.points[i]).collect();
-    check_points(&pts, &format!("frame {} points", frame.key))?;
+    let all: Vec<[f32; 3]> = fg.iter().map(|&i| frame.points[i]).collect();
+    check_points(&all, &format!("frame {} points", frame.key))?;
+    let pre: Vec<usize> = sample_indices(fg.len(), presample.min(fg.len()), seed)
+        .into_iter()
+        .map(|j| fg[j])
+        .collect();
+    let pts: Vec<[f32; 3]> = pre.iter().map(|&i| frame.points[i]).collect();
     let keep = voxel_unique(&pts, voxel)?;
-    let pick = sample_indices(keep.len(), count, seed);
-    let idx: Vec<usize> = pick.iter().map(|&j| fg[keep[j]]).collect();
+    let pick = sample_indices(keep.len(), count, seed.wrapping_add(1));
+    let idx: Vec<usize> = pick.iter().map(|&j| pre[keep[j]]).collect();
     Ok(SampledFrame {
         key: frame.key.clone(),
         points: idx.iter().map(|&i| frame.points[i]).collect(),
@@ -288,7 +304,13 @@ pub fn track_video(
 
     // The initial frame: GT point NOCS (noised), canonical surface queries (scale-noised).
     let f0 = ds.read_frame(frames[0])?;
-    let first = sample_frame(&f0, opts.voxel_size, opts.num_points, vseed)?;
+    let first = sample_frame(
+        &f0,
+        opts.num_presample,
+        opts.voxel_size,
+        opts.num_points,
+        vseed,
+    )?;
     let queries = SurfaceSamples::new(
         &f0.mesh.nocs_verts,
         &f0.mesh.faces,
@@ -304,7 +326,13 @@ pub fn track_video(
     for (step, &fi) in frames.iter().enumerate().skip(1).map(|(s, f)| (s - 1, f)) {
         let frame = ds.read_frame(fi)?;
         let fseed = vseed.wrapping_add(fi as u64 * 7919);
-        let cur = sample_frame(&frame, opts.voxel_size, opts.num_points, fseed)?;
+        let cur = sample_frame(
+            &frame,
+            opts.num_presample,
+            opts.voxel_size,
+            opts.num_points,
+            fseed,
+        )?;
         let refine_mesh = step < opts.max_refine_mesh_step;
         let obs = Observation {
             step,

@@ -263,3 +263,24 @@ fn observation_validation() {
     .validate()
     .is_err());
 }
+
+#[test]
+fn frame_sampling_pipeline() {
+    let ds = fixture();
+    let f = ds.read_frame(1).unwrap();
+    let s = sample_frame(&f, 8000, 0.0025, 700, 3).unwrap();
+    assert_eq!(s.points.len(), 700);
+    // Only garment points, with their own GT NOCS and colours.
+    for (p, n) in s.points.iter().zip(&s.gt_nocs) {
+        let i = f.points.iter().position(|q| q == p).unwrap();
+        assert_eq!(f.cls[i], 0);
+        assert_eq!(&f.nocs[i], n);
+    }
+    assert!(s.rgb.iter().flatten().all(|c| (0.0..=1.0).contains(c)));
+    assert_eq!(s, sample_frame(&f, 8000, 0.0025, 700, 3).unwrap());
+    // A coarse voxel leaves few cells: their points repeat to fill the count.
+    let coarse = sample_frame(&f, 8000, 0.1, 100, 3).unwrap();
+    let distinct: std::collections::HashSet<_> =
+        coarse.points.iter().map(|p| p.map(f32::to_bits)).collect();
+    assert!(distinct.len() < 100 && coarse.points.len() == 100);
+}

@@ -150,6 +150,17 @@ fn videos_and_grip_intervals() {
 }
 
 #[test]
+fn training_pairs_stay_in_videos_and_intervals() {
+    let ds = Dataset::open(root()).unwrap();
+    // ids [-1, 0, 0, 0 | 1, 1]: frame 0 is outside, and no pair crosses the video boundary 3 → 4.
+    assert_eq!(
+        ds.frame_pairs(Split::Train).unwrap(),
+        vec![(1, 2), (2, 3), (4, 5)]
+    );
+    assert!(ds.frame_pairs(Split::Test).unwrap().is_empty());
+}
+
+#[test]
 fn interval_rule_edge_cases() {
     let videos = vec![
         Video {

@@ -601,6 +601,21 @@ impl Dataset {
         Ok(out)
     }
 
+    /// Training pairs `(k, k+1)` of one split: consecutive samples of the same video, both inside grip
+    /// intervals (GarmentTracking pairs `idx` with `idx + 1` and drops frames outside intervals in training).
+    pub fn frame_pairs(&self, split: Split) -> Result<Vec<(usize, usize)>> {
+        let ids = self.grip_interval_ids()?;
+        let mut pairs = Vec::new();
+        for video in self.split_videos(split) {
+            for i in video.frames.start..video.frames.end.saturating_sub(1) {
+                if ids[i] >= 0 && ids[i + 1] >= 0 {
+                    pairs.push((i, i + 1));
+                }
+            }
+        }
+        Ok(pairs)
+    }
+
     /// The garment instances (first key field), sorted and distinct.
     pub fn instances(&self) -> Vec<String> {
         let mut v: Vec<String> = self

@@ -213,6 +213,10 @@ fn round_trip_is_exact() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("Tshirt");
     let mut w = Writer::create(&out, ds.canonical_aabb()).unwrap();
+    assert!(ds.root_attrs().is_empty());
+    let mut provenance = serde_json::Map::new();
+    provenance.insert("generator".into(), "test".into());
+    w.set_root_attrs(&provenance).unwrap();
     let frames: Vec<_> = (0..ds.len()).map(|i| ds.read_frame(i).unwrap()).collect();
     for f in &frames {
         w.write_frame(f).unwrap();
@@ -220,6 +224,7 @@ fn round_trip_is_exact() {
     w.finish().unwrap();
     let back = Dataset::open(&out).unwrap();
     assert_eq!(back.keys(), ds.keys());
+    assert_eq!(back.root_attrs(), provenance);
     assert_eq!(back.videos(), ds.videos());
     assert_eq!(back.canonical_aabb(), ds.canonical_aabb());
     for (i, f) in frames.iter().enumerate() {

@@ -387,6 +387,14 @@ impl Dataset {
         })
     }
 
+    /// The root group's `.zattrs` (empty when absent, as in VR-Folding itself).
+    pub fn root_attrs(&self) -> Map<String, Value> {
+        match read_json(&self.root.join(".zattrs")) {
+            Ok(Value::Object(m)) => m,
+            _ => Map::new(),
+        }
+    }
+
     /// The category root.
     pub fn root(&self) -> &Path {
         &self.root
@@ -743,6 +751,12 @@ impl Writer {
             canonical_aabb,
             cloth_aabb: None,
         })
+    }
+
+    /// Writes `.zattrs` on the root group: provenance such as the generator's version and seed, which
+    /// [`Dataset::root_attrs`] reads back (VR-Folding's own roots have none).
+    pub fn set_root_attrs(&mut self, attrs: &Map<String, Value>) -> Result<()> {
+        zarr::write_group(&self.root, Some(attrs))
     }
 
     /// Writes one sample group (after [`Frame::validate`]).

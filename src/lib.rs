@@ -7,5 +7,6 @@
 pub mod data;
 pub mod error;
 pub mod metrics;
+pub mod nn;
 
 pub use error::{Error, Result};

@@ -1,0 +1,8 @@
+//! Network building blocks shared by the models: sparse 3D convolution and the sparse ResUNet, dense 3D ops and
+//! the UNet3D, grid ops (scatter-max, trilinear sampling), point blocks and attention.
+//!
+//! Every op here is differentiable with respect to its floating-point inputs and checked in `tests/nn_*.rs`
+//! against naive loops and f64 finite differences. See `docs/nn.md` for the decisions taken where the upstream
+//! code is ambiguous.
+
+pub mod sparse;

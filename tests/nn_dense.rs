@@ -1,5 +1,13 @@
 //! Dense 3D ops and grid ops against naive loops and f64 finite differences; UNet3D structure.
 
+#![allow(
+    clippy::identity_op,
+    clippy::erasing_op,
+    clippy::too_many_arguments,
+    clippy::cloned_ref_to_slice_refs,
+    clippy::needless_range_loop
+)]
+
 mod nn_common;
 
 use candle_core::{DType, Device, Module, Tensor};

@@ -1,6 +1,14 @@
 //! SparseResUNet: parameter count of the paper preset, output sites and point order, translation equivariance,
 //! gradients to every weight, a training step, determinism.
 
+#![allow(
+    clippy::identity_op,
+    clippy::erasing_op,
+    clippy::too_many_arguments,
+    clippy::cloned_ref_to_slice_refs,
+    clippy::needless_range_loop
+)]
+
 mod nn_common;
 
 use candle_core::{DType, Device, Tensor};

@@ -1,6 +1,14 @@
 //! Sparse conv: golden fixtures (torch float64 dense conv3d), naive loops, f64 finite differences, caching,
 //! batch norm over active sites, voxelisation.
 
+#![allow(
+    clippy::identity_op,
+    clippy::erasing_op,
+    clippy::too_many_arguments,
+    clippy::cloned_ref_to_slice_refs,
+    clippy::needless_range_loop
+)]
+
 mod nn_common;
 
 use std::collections::HashMap;

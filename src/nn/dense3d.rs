@@ -60,7 +60,7 @@ pub fn conv3d(x: &Tensor, w: &Tensor, pad: usize) -> Result<Tensor> {
 /// maximum (candle's `max` backward; tied maxima each receive it).
 pub fn max_pool3d_2(x: &Tensor) -> Result<Tensor> {
     let (b, c, d, h, w) = x.dims5()?;
-    if d % 2 != 0 || h % 2 != 0 || w % 2 != 0 {
+    if !d.is_multiple_of(2) || !h.is_multiple_of(2) || !w.is_multiple_of(2) {
         return Err(Error::invalid(format!(
             "max_pool3d_2 needs even sizes, got {:?}",
             x.dims()
@@ -105,7 +105,7 @@ pub struct GroupNorm {
 impl GroupNorm {
     /// `groups` must divide `channels`.
     pub fn new(groups: usize, channels: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
-        if groups == 0 || channels % groups != 0 {
+        if groups == 0 || !channels.is_multiple_of(groups) {
             return Err(Error::Config(format!(
                 "GroupNorm: {groups} groups do not divide {channels} channels"
             )));
@@ -152,7 +152,7 @@ pub struct Conv3d {
 impl Conv3d {
     /// `cin → cout`, odd kernel `k`; names `weight`, `bias`.
     pub fn new(cin: usize, cout: usize, k: usize, bias: bool, vb: VarBuilder) -> Result<Self> {
-        if k % 2 == 0 {
+        if k.is_multiple_of(2) {
             return Err(Error::Config(format!("Conv3d kernel must be odd, got {k}")));
         }
         let fan_in = (cin * k * k * k) as f64;

@@ -229,7 +229,7 @@ pub fn trilinear_sample(volume: &Tensor, grid: &Tensor) -> Result<Tensor> {
     }
     // lower corner per axis, kept ≤ size − 2 so that corner + 1 is in range (size 1: both corners 0)
     let mut lo = vec![0f64; b * m * 3];
-    let mut idx: Vec<Vec<u32>> = vec![Vec::with_capacity(b * m); 8];
+    let mut idx: Vec<Vec<u32>> = (0..8).map(|_| Vec::with_capacity(b * m)).collect();
     for bi in 0..b {
         for q in 0..m {
             let base = (bi * m + q) * 3;

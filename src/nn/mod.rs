@@ -5,7 +5,9 @@
 //! against naive loops and f64 finite differences. See `docs/nn.md` for the decisions taken where the upstream
 //! code is ambiguous.
 
+pub mod attention;
 pub mod dense3d;
 pub mod grid;
+pub mod point;
 pub mod resunet;
 pub mod sparse;

@@ -1,0 +1,409 @@
+//! Point-set blocks: shared MLP / PointNet (3-D or 2-D input), and PointNet++ set abstraction (farthest point
+//! sampling, ball query, grouping) and feature propagation (3-NN inverse-distance interpolation).
+
+use candle_core::{ModuleT, Tensor, D};
+use candle_nn::{Init, VarBuilder};
+use rayon::prelude::*;
+
+use crate::{Error, Result};
+
+/// Order of BatchNorm and ReLU in a [`SharedMlp`] layer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MlpOrder {
+    /// `Linear/Conv1d → BN → ReLU` (GarmentTracking's MLP_V2 / MiniPointNet).
+    BnRelu,
+    /// `Linear → ReLU → BN` (GarmentNets' PyG MLPs).
+    ReluBn,
+}
+
+/// A per-point MLP on the last axis of (..., C) tensors (Conv1d k1 ≡ Linear per point), with BatchNorm over
+/// all points. Layer `i` has `layers.{i}.weight` (out, in), `layers.{i}.bias` (out) and `layers.{i}.bn.*`.
+///
+/// ```
+/// use candle_core::{DType, Device, Tensor};
+/// use candle_nn::{VarBuilder, VarMap};
+/// use gaptdar::nn::point::{MlpOrder, SharedMlp};
+/// let vm = VarMap::new();
+/// let mlp = SharedMlp::new(&[3, 16, 8], MlpOrder::BnRelu, true, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+/// let x = Tensor::zeros((2, 100, 3), DType::F32, &Device::Cpu).unwrap();
+/// assert_eq!(mlp.forward_t(&x, false).unwrap().dims(), &[2, 100, 8]);
+/// ```
+#[derive(Debug, Clone)]
+pub struct SharedMlp {
+    layers: Vec<(Tensor, Tensor, Option<candle_nn::BatchNorm>)>,
+    order: MlpOrder,
+}
+
+impl SharedMlp {
+    /// `channels = [in, h1, ..., out]`; `plain_last`: the last layer is a bare linear map (no BN/ReLU).
+    pub fn new(
+        channels: &[usize],
+        order: MlpOrder,
+        plain_last: bool,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        if channels.len() < 2 || channels.contains(&0) {
+            return Err(Error::Config(format!("bad MLP channels {channels:?}")));
+        }
+        let n = channels.len() - 1;
+        let mut layers = Vec::with_capacity(n);
+        for i in 0..n {
+            let (cin, cout) = (channels[i], channels[i + 1]);
+            let vb = vb.pp(format!("layers.{i}"));
+            let bound = 1.0 / (cin as f64).sqrt();
+            let w = vb.get_with_hints(
+                (cout, cin),
+                "weight",
+                Init::Uniform {
+                    lo: -bound,
+                    up: bound,
+                },
+            )?;
+            let b = vb.get_with_hints(
+                cout,
+                "bias",
+                Init::Uniform {
+                    lo: -bound,
+                    up: bound,
+                },
+            )?;
+            let bn = if plain_last && i == n - 1 {
+                None
+            } else {
+                Some(candle_nn::batch_norm(cout, 1e-5, vb.pp("bn"))?)
+            };
+            layers.push((w, b, bn));
+        }
+        Ok(Self { layers, order })
+    }
+
+    /// Output channels.
+    pub fn out_channels(&self) -> usize {
+        self.layers.last().map_or(0, |l| l.1.dim(0).unwrap_or(0))
+    }
+
+    /// Applies layer `i` only (for taking intermediate point features).
+    pub fn layer_t(&self, i: usize, x: &Tensor, train: bool) -> Result<Tensor> {
+        let (w, b, bn) = self
+            .layers
+            .get(i)
+            .ok_or_else(|| Error::invalid(format!("MLP has no layer {i}")))?;
+        let dims = x.dims().to_vec();
+        let c = *dims
+            .last()
+            .ok_or_else(|| Error::invalid("MLP input must have rank ≥ 1"))?;
+        // (..., C) -> (P, C)
+        let flat = x.reshape(((), c))?;
+        let y = flat.matmul(&w.t()?)?.broadcast_add(b)?;
+        let y = match bn {
+            None => y,
+            Some(bn) => match self.order {
+                MlpOrder::BnRelu => bn.forward_t(&y, train)?.relu()?,
+                MlpOrder::ReluBn => bn.forward_t(&y.relu()?, train)?,
+            },
+        };
+        let mut out = dims;
+        *out.last_mut().unwrap_or(&mut 0) = y.dim(1)?;
+        Ok(y.reshape(out)?)
+    }
+
+    /// All layers.
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let mut h = x.clone();
+        for i in 0..self.layers.len() {
+            h = self.layer_t(i, &h, train)?;
+        }
+        Ok(h)
+    }
+}
+
+/// PointNet: a [`SharedMlp`] followed by a max over the points, for (B, N, C) sets of any input dimension (use
+/// `in = 2` for the 2-D PointNet over (N, 2) plane coordinates). Returns the global (B, C') and the point-wise
+/// feature after the first layer (B, N, C1), as GarmentTracking's MiniPointNet.
+#[derive(Debug, Clone)]
+pub struct PointNet {
+    mlp: SharedMlp,
+}
+
+impl PointNet {
+    /// `channels = [in, ..., out]`; BN → ReLU on every layer but the last (MiniPointNet).
+    pub fn new(channels: &[usize], vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            mlp: SharedMlp::new(channels, MlpOrder::BnRelu, true, vb)?,
+        })
+    }
+    /// (global (B, C'), point features after layer 1 (B, N, C1)).
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<(Tensor, Tensor)> {
+        let p1 = self.mlp.layer_t(0, x, train)?;
+        let mut h = p1.clone();
+        for i in 1..self.mlp.layers.len() {
+            h = self.mlp.layer_t(i, &h, train)?;
+        }
+        Ok((h.max(D::Minus2)?, p1))
+    }
+}
+
+fn d2(a: &[f32; 3], b: &[f32; 3]) -> f32 {
+    (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)
+}
+
+/// Farthest point sampling of `m` points starting at index `start` (deterministic); returns indices.
+pub fn farthest_point_sampling(points: &[[f32; 3]], m: usize, start: usize) -> Result<Vec<u32>> {
+    if points.is_empty() || m == 0 || m > points.len() || start >= points.len() {
+        return Err(Error::invalid(format!(
+            "FPS: cannot pick {m} of {} points from index {start}",
+            points.len()
+        )));
+    }
+    let mut dist = vec![f32::INFINITY; points.len()];
+    let mut out = Vec::with_capacity(m);
+    let mut cur = start;
+    for _ in 0..m {
+        out.push(cur as u32);
+        let c = points[cur];
+        let mut best = (f32::NEG_INFINITY, 0usize);
+        for (i, p) in points.iter().enumerate() {
+            let v = dist[i].min(d2(p, &c));
+            dist[i] = v;
+            if v > best.0 {
+                best = (v, i);
+            }
+        }
+        cur = best.1;
+    }
+    Ok(out)
+}
+
+/// Ball query: for each centre, up to `k` points within `radius` in index order (PyG's `radius`); a centre with
+/// no point in range gets its nearest point. Returns (M·k) indices, row-major, each row padded by repeating its
+/// first neighbour, and the number of real neighbours per row ([`group_and_pool`] masks the padding out, so a
+/// duplicate never receives a second copy of the gradient).
+pub fn ball_query(
+    points: &[[f32; 3]],
+    centres: &[[f32; 3]],
+    radius: f32,
+    k: usize,
+) -> Result<(Vec<u32>, Vec<usize>)> {
+    if points.is_empty() || k == 0 || !(radius > 0.0) {
+        return Err(Error::invalid(
+            "ball query needs points, k > 0 and radius > 0",
+        ));
+    }
+    let r2 = radius * radius;
+    let rows: Vec<(Vec<u32>, usize)> = centres
+        .par_iter()
+        .map(|c| {
+            let mut row = Vec::with_capacity(k);
+            for (i, p) in points.iter().enumerate() {
+                if d2(p, c) <= r2 {
+                    row.push(i as u32);
+                    if row.len() == k {
+                        break;
+                    }
+                }
+            }
+            if row.is_empty() {
+                let near = points
+                    .iter()
+                    .enumerate()
+                    .min_by(|a, b| d2(a.1, c).total_cmp(&d2(b.1, c)))
+                    .map_or(0, |(i, _)| i as u32);
+                row.push(near);
+            }
+            let (first, count) = (row[0], row.len());
+            row.resize(k, first);
+            (row, count)
+        })
+        .collect();
+    let counts = rows.iter().map(|r| r.1).collect();
+    Ok((rows.into_iter().flat_map(|r| r.0).collect(), counts))
+}
+
+/// For each target, its `k` nearest sources (brute force, ties by index) and squared distances.
+pub fn knn(sources: &[[f32; 3]], targets: &[[f32; 3]], k: usize) -> Result<(Vec<u32>, Vec<f32>)> {
+    if k == 0 || k > sources.len() {
+        return Err(Error::invalid(format!(
+            "kNN: k = {k} with {} sources",
+            sources.len()
+        )));
+    }
+    let rows: Vec<(Vec<u32>, Vec<f32>)> = targets
+        .par_iter()
+        .map(|t| {
+            let mut best: Vec<(f32, u32)> = Vec::with_capacity(k + 1);
+            for (i, s) in sources.iter().enumerate() {
+                let d = d2(s, t);
+                if best.len() < k || d < best[best.len() - 1].0 {
+                    let pos = best.partition_point(|b| b.0 <= d);
+                    best.insert(pos, (d, i as u32));
+                    best.truncate(k);
+                }
+            }
+            (
+                best.iter().map(|b| b.1).collect(),
+                best.iter().map(|b| b.0).collect(),
+            )
+        })
+        .collect();
+    let mut idx = Vec::with_capacity(targets.len() * k);
+    let mut dist = Vec::with_capacity(targets.len() * k);
+    for (i, d) in rows {
+        idx.extend(i);
+        dist.extend(d);
+    }
+    Ok((idx, dist))
+}
+
+fn pos_tensor(p: &[[f32; 3]], like: &Tensor) -> Result<Tensor> {
+    let flat: Vec<f32> = p.iter().flatten().copied().collect();
+    Ok(Tensor::from_vec(flat, (p.len(), 3), like.device())?.to_dtype(like.dtype())?)
+}
+
+/// PointNet++ set abstraction (PyG `PointConv` with max aggregation): FPS by `ratio`, ball query
+/// (`radius`, `k`), messages `[x_j, pos_j − pos_i]` through a [`SharedMlp`], max over neighbours.
+#[derive(Debug, Clone)]
+pub struct SetAbstraction {
+    ratio: f32,
+    radius: f32,
+    k: usize,
+    mlp: SharedMlp,
+}
+
+impl SetAbstraction {
+    /// `channels[0]` must be the feature width + 3.
+    pub fn new(
+        ratio: f32,
+        radius: f32,
+        k: usize,
+        channels: &[usize],
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        if !(ratio > 0.0 && ratio <= 1.0) {
+            return Err(Error::Config(format!(
+                "SA ratio must be in (0, 1], got {ratio}"
+            )));
+        }
+        Ok(Self {
+            ratio,
+            radius,
+            k,
+            mlp: SharedMlp::new(channels, MlpOrder::ReluBn, false, vb.pp("mlp"))?,
+        })
+    }
+
+    /// One point cloud: features (N, C) at `pos` → (sampled positions, their indices, features (M, C')).
+    pub fn forward_t(
+        &self,
+        x: &Tensor,
+        pos: &[[f32; 3]],
+        train: bool,
+    ) -> Result<(Vec<[f32; 3]>, Vec<u32>, Tensor)> {
+        let n = pos.len();
+        let m = ((n as f32 * self.ratio).ceil() as usize).clamp(1, n);
+        let idx = farthest_point_sampling(pos, m, 0)?;
+        let centres: Vec<[f32; 3]> = idx.iter().map(|&i| pos[i as usize]).collect();
+        let (nb, counts) = ball_query(pos, &centres, self.radius, self.k)?;
+        let y = group_and_pool(x, pos, &centres, &nb, &counts, self.k, |g| {
+            self.mlp.forward_t(g, train)
+        })?;
+        Ok((centres, idx, y))
+    }
+}
+
+/// Gathers `[x_j, pos_j − pos_i]` for the (M, k) neighbour table, applies `f` on (M, k, C + 3), max over the
+/// first `counts[i]` neighbours of each row.
+pub fn group_and_pool(
+    x: &Tensor,
+    pos: &[[f32; 3]],
+    centres: &[[f32; 3]],
+    neighbours: &[u32],
+    counts: &[usize],
+    k: usize,
+    f: impl Fn(&Tensor) -> Result<Tensor>,
+) -> Result<Tensor> {
+    let m = centres.len();
+    let (n, c) = x.dims2()?;
+    if neighbours.len() != m * k
+        || counts.len() != m
+        || counts.iter().any(|&c| c == 0 || c > k)
+        || neighbours.iter().any(|&i| i as usize >= n)
+        || pos.len() != n
+    {
+        return Err(Error::invalid("group: neighbour table does not fit"));
+    }
+    let ids = Tensor::from_vec(neighbours.to_vec(), m * k, x.device())?;
+    let p = pos_tensor(pos, x)?;
+    let ctr = pos_tensor(centres, x)?.reshape((m, 1, 3))?;
+    // (M, k, 3) relative positions and (M, k, C) features
+    let rel = p
+        .index_select(&ids, 0)?
+        .reshape((m, k, 3))?
+        .broadcast_sub(&ctr)?;
+    let xj = x.index_select(&ids, 0)?.reshape((m, k, c))?;
+    let h = f(&Tensor::cat(&[&xj, &rel], 2)?)?;
+    // padded slots get −1e30 so that they never win the max
+    let mask: Vec<f32> = (0..m * k)
+        .map(|j| if j % k < counts[j / k] { 0.0 } else { -1e30 })
+        .collect();
+    let mask = Tensor::from_vec(mask, (m, k, 1), x.device())?.to_dtype(h.dtype())?;
+    Ok(h.broadcast_add(&mask)?.max(1)?)
+}
+
+/// `Σ_j w_j f_j / Σ_j w_j` over the `k` nearest sources with `w = 1 / max(d², 1e-16)` (PyG `knn_interpolate`).
+pub fn knn_interpolate(
+    x: &Tensor,
+    sources: &[[f32; 3]],
+    targets: &[[f32; 3]],
+    k: usize,
+) -> Result<Tensor> {
+    let (n, c) = x.dims2()?;
+    if n != sources.len() {
+        return Err(Error::invalid(
+            "knn_interpolate: features and sources differ",
+        ));
+    }
+    let (idx, dist) = knn(sources, targets, k)?;
+    let t = targets.len();
+    let mut w: Vec<f32> = dist.iter().map(|d| 1.0 / d.max(1e-16)).collect();
+    for row in w.chunks_mut(k) {
+        let s: f32 = row.iter().sum();
+        row.iter_mut().for_each(|v| *v /= s);
+    }
+    let ids = Tensor::from_vec(idx, t * k, x.device())?;
+    let w = Tensor::from_vec(w, (t, k, 1), x.device())?.to_dtype(x.dtype())?;
+    // (T, k, C) · (T, k, 1) summed over k
+    Ok(x.index_select(&ids, 0)?
+        .reshape((t, k, c))?
+        .broadcast_mul(&w)?
+        .sum(1)?)
+}
+
+/// PointNet++ feature propagation: k-NN interpolation (k = 3, or 1 to broadcast a global feature), concat
+/// the skip features, [`SharedMlp`].
+#[derive(Debug, Clone)]
+pub struct FeaturePropagation {
+    k: usize,
+    mlp: SharedMlp,
+}
+
+impl FeaturePropagation {
+    /// `channels[0]` = coarse width + skip width.
+    pub fn new(k: usize, channels: &[usize], vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            k,
+            mlp: SharedMlp::new(channels, MlpOrder::ReluBn, false, vb.pp("mlp"))?,
+        })
+    }
+    /// Coarse features (M, C) at `coarse` → (N, C') at `fine`, with skip features (N, S).
+    pub fn forward_t(
+        &self,
+        x: &Tensor,
+        coarse: &[[f32; 3]],
+        skip: &Tensor,
+        fine: &[[f32; 3]],
+        train: bool,
+    ) -> Result<Tensor> {
+        let h = knn_interpolate(x, coarse, fine, self.k.min(coarse.len()))?;
+        self.mlp.forward_t(&Tensor::cat(&[&h, skip], 1)?, train)
+    }
+}

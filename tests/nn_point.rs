@@ -1,0 +1,443 @@
+//! Point blocks and attention: naive loops, f64 finite differences, invariances, weight sharing.
+#![allow(clippy::needless_range_loop, clippy::cloned_ref_to_slice_refs)]
+
+mod nn_common;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use gaptdar::nn::attention::*;
+use gaptdar::nn::point::*;
+use nn_common::*;
+use rand::Rng;
+
+fn pts(seed: u64, n: usize) -> Vec<[f32; 3]> {
+    let mut r = rng(seed);
+    (0..n)
+        .map(|_| {
+            [
+                r.random_range(0.0..1.0),
+                r.random_range(0.0..1.0),
+                r.random_range(0.0..0.3),
+            ]
+        })
+        .collect()
+}
+
+fn d2(a: &[f32; 3], b: &[f32; 3]) -> f32 {
+    (0..3).map(|i| (a[i] - b[i]).powi(2)).sum()
+}
+
+#[test]
+fn shared_mlp_eval_matches_manual_and_train_has_fd_gradients() {
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu);
+    let mlp = SharedMlp::new(&[3, 5, 4], MlpOrder::BnRelu, true, vb.pp("m")).unwrap();
+    let mut r = rng(1);
+    let x = rand_t(&mut r, &[2, 7, 3], DType::F64);
+    let y = flat(&mlp.forward_t(&x, false).unwrap());
+    let data = vm.data().lock().unwrap();
+    let (w0, b0, w1, b1) = (
+        flat(data["m.layers.0.weight"].as_tensor()),
+        flat(data["m.layers.0.bias"].as_tensor()),
+        flat(data["m.layers.1.weight"].as_tensor()),
+        flat(data["m.layers.1.bias"].as_tensor()),
+    );
+    drop(data);
+    let xv = flat(&x);
+    for p in 0..14 {
+        let h: Vec<f64> = (0..5)
+            .map(|o| {
+                ((0..3).map(|i| w0[o * 3 + i] * xv[p * 3 + i]).sum::<f64>() + b0[o])
+                    / (1.0f64 + 1e-5).sqrt()
+            })
+            .map(|v| v.max(0.0))
+            .collect();
+        for o in 0..4 {
+            let want = (0..5).map(|i| w1[o * 5 + i] * h[i]).sum::<f64>() + b1[o];
+            assert!((y[p * 4 + o] - want).abs() < 1e-12);
+        }
+    }
+    let xv = var(x);
+    let mut vars = vec![xv.clone()];
+    vars.extend(
+        vm.all_vars()
+            .into_iter()
+            .filter(|v| v.dims() != [5] || true),
+    );
+    let vars: Vec<_> = vars.into_iter().collect();
+    // running stats are vars too; FD on them is zero both ways in train mode
+    let e = grad_check(
+        &vars[..1],
+        &|| mlp.forward_t(xv.as_tensor(), true).unwrap(),
+        20,
+        2,
+    );
+    assert!(e < 1e-6, "mlp fd {e}");
+}
+
+#[test]
+fn pointnet_global_feature_is_permutation_invariant_2d_and_3d() {
+    for dim in [2usize, 3] {
+        let vm = VarMap::new();
+        let net = PointNet::new(
+            &[dim, 16, 32],
+            VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu),
+        )
+        .unwrap();
+        let mut r = rng(3);
+        let x = rand_t(&mut r, &[1, 50, dim], DType::F32);
+        let perm: Vec<u32> = (0..50u32).map(|i| (i * 17) % 50).collect();
+        let xp = x
+            .index_select(&Tensor::new(perm.as_slice(), &Device::Cpu).unwrap(), 1)
+            .unwrap();
+        let (g, p1) = net.forward_t(&x, false).unwrap();
+        let (gp, _) = net.forward_t(&xp, false).unwrap();
+        assert_eq!(g.dims(), &[1, 32]);
+        assert_eq!(p1.dims(), &[1, 50, 16]);
+        assert!(rel_err(&flat(&g), &flat(&gp)) < 1e-6);
+    }
+}
+
+#[test]
+fn fps_ball_query_knn_match_brute_force() {
+    let p = pts(4, 300);
+    let idx = farthest_point_sampling(&p, 40, 5).unwrap();
+    assert_eq!(idx[0], 5);
+    for j in 1..idx.len() {
+        let mind = |i: usize| {
+            idx[..j]
+                .iter()
+                .map(|&s| d2(&p[i], &p[s as usize]))
+                .fold(f32::INFINITY, f32::min)
+        };
+        let best = (0..p.len()).map(mind).fold(f32::NEG_INFINITY, f32::max);
+        assert_eq!(mind(idx[j] as usize), best, "step {j}");
+    }
+    let centres: Vec<[f32; 3]> = idx.iter().map(|&i| p[i as usize]).collect();
+    let (rad, k) = (0.15f32, 8);
+    let (nb, counts) = ball_query(&p, &centres, rad, k).unwrap();
+    for (ci, c) in centres.iter().enumerate() {
+        let within: Vec<u32> = (0..p.len() as u32)
+            .filter(|&i| d2(&p[i as usize], c) <= rad * rad)
+            .collect();
+        let row = &nb[ci * k..(ci + 1) * k];
+        let take = within.len().min(k);
+        assert_eq!(&row[..take], &within[..take]);
+        assert_eq!(counts[ci], take);
+        assert!(row[take..].iter().all(|&v| v == within[0]));
+    }
+    let q = pts(5, 20);
+    let (ki, kd) = knn(&p, &q, 3).unwrap();
+    for (t, qq) in q.iter().enumerate() {
+        let mut all: Vec<(f32, u32)> = p
+            .iter()
+            .enumerate()
+            .map(|(i, s)| (d2(s, qq), i as u32))
+            .collect();
+        all.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        for j in 0..3 {
+            assert_eq!(ki[t * 3 + j], all[j].1);
+            assert_eq!(kd[t * 3 + j], all[j].0);
+        }
+    }
+}
+
+#[test]
+fn knn_interpolation_weights_and_set_abstraction_gradients() {
+    let p = pts(6, 60);
+    let q = pts(7, 15);
+    let mut r = rng(8);
+    let x = rand_t(&mut r, &[60, 4], DType::F64);
+    let y = flat(&knn_interpolate(&x, &p, &q, 3).unwrap());
+    let xv = flat(&x);
+    let (ki, kd) = knn(&p, &q, 3).unwrap();
+    for t in 0..15 {
+        let w: Vec<f64> = (0..3)
+            .map(|j| 1.0 / (kd[t * 3 + j] as f64).max(1e-16))
+            .collect();
+        let s: f64 = w.iter().sum();
+        for c in 0..4 {
+            let want: f64 = (0..3)
+                .map(|j| w[j] / s * xv[ki[t * 3 + j] as usize * 4 + c])
+                .sum();
+            assert!((y[t * 4 + c] - want).abs() < 1e-6);
+        }
+    }
+    // interpolating at the sources with k = 1 returns the features
+    let same = knn_interpolate(&x, &p, &p, 1).unwrap();
+    assert!(rel_err(&flat(&same), &xv) < 1e-12);
+    // SA: shapes and FD gradients w.r.t. the input features
+    let vm = VarMap::new();
+    let sa = SetAbstraction::new(
+        0.5,
+        0.3,
+        16,
+        &[4 + 3, 8, 8],
+        VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu),
+    )
+    .unwrap();
+    let (centres, idx, f) = sa.forward_t(&x, &p, false).unwrap();
+    assert_eq!((centres.len(), idx.len()), (30, 30));
+    assert_eq!(f.dims(), &[30, 8]);
+    let xvar = var(x);
+    let e = grad_check(
+        &[xvar.clone()],
+        &|| sa.forward_t(xvar.as_tensor(), &p, false).unwrap().2,
+        30,
+        9,
+    );
+    assert!(e < 1e-6, "sa fd {e}");
+    let fp = FeaturePropagation::new(
+        3,
+        &[8 + 4, 8],
+        VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu).pp("fp"),
+    )
+    .unwrap();
+    let out = fp
+        .forward_t(&f, &centres, xvar.as_tensor(), &p, false)
+        .unwrap();
+    assert_eq!(out.dims(), &[60, 8]);
+}
+
+/// The offset-attention formula, per element.
+fn naive_attention(
+    q: &[f64],
+    k: &[f64],
+    v: &[f64],
+    nq: usize,
+    nk: usize,
+    d: usize,
+    w: [&[f64]; 4],
+) -> Vec<f64> {
+    let lin = |x: &[f64], n: usize, w: &[f64]| -> Vec<f64> {
+        let mut o = vec![0.0; n * d];
+        for i in 0..n {
+            for a in 0..d {
+                o[i * d + a] = (0..d).map(|b| w[a * d + b] * x[i * d + b]).sum();
+            }
+        }
+        o
+    };
+    let norm = |x: &mut Vec<f64>, n: usize| {
+        for i in 0..n {
+            let s = (0..d)
+                .map(|a| x[i * d + a].powi(2))
+                .sum::<f64>()
+                .sqrt()
+                .max(1e-12);
+            for a in 0..d {
+                x[i * d + a] /= s;
+            }
+        }
+    };
+    let (mut qq, mut kk, vv) = (lin(q, nq, w[0]), lin(k, nk, w[1]), lin(v, nk, w[2]));
+    norm(&mut qq, nq);
+    norm(&mut kk, nk);
+    let mut a = vec![0.0; nq * nk];
+    for i in 0..nq {
+        let s: Vec<f64> = (0..nk)
+            .map(|j| (0..d).map(|c| qq[i * d + c] * kk[j * d + c]).sum())
+            .collect();
+        let m = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let z: f64 = s.iter().map(|x| (x - m).exp()).sum();
+        for j in 0..nk {
+            a[i * nk + j] = (s[j] - m).exp() / z;
+        }
+    }
+    for j in 0..nk {
+        let col: f64 = (0..nq).map(|i| a[i * nk + j]).sum();
+        for i in 0..nq {
+            a[i * nk + j] /= 1e-9 + col;
+        }
+    }
+    let mut off = vec![0.0; nq * d];
+    for i in 0..nq {
+        for c in 0..d {
+            off[i * d + c] =
+                q[i * d + c] - (0..nk).map(|j| a[i * nk + j] * vv[j * d + c]).sum::<f64>();
+        }
+    }
+    lin(&off, nq, w[3])
+        .into_iter()
+        .map(|x| x.max(0.0))
+        .collect()
+}
+
+#[test]
+fn offset_attention_matches_formula_and_fd() {
+    let vm = VarMap::new();
+    let att = OffsetAttention::new(
+        6,
+        VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu).pp("a"),
+    )
+    .unwrap();
+    let mut r = rng(10);
+    let (nq, nk, d) = (9, 7, 6);
+    let q = rand_t(&mut r, &[1, nq, d], DType::F64);
+    let k = rand_t(&mut r, &[1, nk, d], DType::F64);
+    let v = rand_t(&mut r, &[1, nk, d], DType::F64);
+    let y = flat(&att.forward(&q, &k, &v).unwrap());
+    let data = vm.data().lock().unwrap();
+    let ws: Vec<Vec<f64>> = ["a.WQ", "a.WK", "a.WV", "a.WT"]
+        .iter()
+        .map(|n| flat(data[*n].as_tensor()))
+        .collect();
+    drop(data);
+    let want = naive_attention(
+        &flat(&q),
+        &flat(&k),
+        &flat(&v),
+        nq,
+        nk,
+        d,
+        [&ws[0], &ws[1], &ws[2], &ws[3]],
+    );
+    assert!(rel_err(&y, &want) < 1e-12);
+    assert!(want.iter().any(|&x| x > 0.0));
+    let (qv, kv, vv) = (var(q), var(k), var(v));
+    let mut vars = vec![qv.clone(), kv.clone(), vv.clone()];
+    vars.extend(vm.all_vars());
+    let e = grad_check(
+        &vars,
+        &|| {
+            att.forward(qv.as_tensor(), kv.as_tensor(), vv.as_tensor())
+                .unwrap()
+        },
+        15,
+        11,
+    );
+    assert!(e < 1e-6, "attention fd {e}");
+}
+
+#[test]
+fn norms_match_naive_and_fd() {
+    let mut r = rng(12);
+    let x = rand_t(&mut r, &[2, 5, 4], DType::F64);
+    let w = rand_t(&mut r, &[4], DType::F64);
+    let b = rand_t(&mut r, &[4], DType::F64);
+    let ln = flat(&layer_norm(&x, &w, &b, 1e-5).unwrap());
+    let inn = flat(&instance_norm_points(&x, 1e-5).unwrap());
+    let (xv, wv, bv) = (flat(&x), flat(&w), flat(&b));
+    for bi in 0..2 {
+        for n in 0..5 {
+            let row: Vec<f64> = (0..4).map(|c| xv[(bi * 5 + n) * 4 + c]).collect();
+            let m = row.iter().sum::<f64>() / 4.0;
+            let var_ = row.iter().map(|v| (v - m).powi(2)).sum::<f64>() / 4.0;
+            for c in 0..4 {
+                assert!(
+                    (ln[(bi * 5 + n) * 4 + c]
+                        - ((row[c] - m) / (var_ + 1e-5).sqrt() * wv[c] + bv[c]))
+                        .abs()
+                        < 1e-12
+                );
+            }
+        }
+        for c in 0..4 {
+            let col: Vec<f64> = (0..5).map(|n| xv[(bi * 5 + n) * 4 + c]).collect();
+            let m = col.iter().sum::<f64>() / 5.0;
+            let var_ = col.iter().map(|v| (v - m).powi(2)).sum::<f64>() / 5.0;
+            for n in 0..5 {
+                assert!(
+                    (inn[(bi * 5 + n) * 4 + c] - (col[n] - m) / (var_ + 1e-5).sqrt()).abs() < 1e-12
+                );
+            }
+        }
+    }
+    let (xv, wv, bv) = (var(x), var(w), var(b));
+    assert!(
+        grad_check(
+            &[xv.clone(), wv.clone(), bv.clone()],
+            &|| layer_norm(xv.as_tensor(), wv.as_tensor(), bv.as_tensor(), 1e-5).unwrap(),
+            20,
+            13
+        ) < 1e-6
+    );
+    assert!(
+        grad_check(
+            &[xv.clone()],
+            &|| instance_norm_points(xv.as_tensor(), 1e-5).unwrap(),
+            20,
+            14
+        ) < 1e-6
+    );
+}
+
+#[test]
+fn fusion_transformer_shares_self_attention_and_is_seeded() {
+    let build = |seed| {
+        let vm = VarMap::new();
+        let t = FusionTransformer::new(
+            8,
+            8,
+            0.1,
+            seed,
+            VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu),
+        )
+        .unwrap();
+        // seeded weights (candle's VarMap init is not seeded), so that this test is deterministic
+        let mut r = rng(99);
+        let mut names: Vec<String> = vm.data().lock().unwrap().keys().cloned().collect();
+        names.sort();
+        for k in names {
+            if k.contains("running_") {
+                continue;
+            }
+            let v = vm.data().lock().unwrap()[&k].clone();
+            v.set(&(rand_t(&mut r, v.dims(), DType::F32) * 0.6).unwrap())
+                .unwrap();
+        }
+        (vm, t)
+    };
+    let (vm, t) = build(0);
+    let keys: Vec<String> = vm.data().lock().unwrap().keys().cloned().collect();
+    assert_eq!(
+        keys.iter().filter(|k| k.ends_with(".WQ")).count(),
+        2,
+        "one shared self-attention + one cross-attention: {keys:?}"
+    );
+    assert!(
+        keys.iter().any(|k| k == "self_attn.WQ")
+            && keys.iter().any(|k| k == "decoder.cross_attn.WQ")
+    );
+    let mut r = rng(15);
+    let f1 = rand_t(&mut r, &[1, 30, 8], DType::F32);
+    let p1 = rand_t(&mut r, &[1, 30, 6], DType::F32);
+    let f2 = rand_t(&mut r, &[1, 20, 8], DType::F32);
+    let p2 = rand_t(&mut r, &[1, 20, 3], DType::F32);
+    let y = t.forward_t(&f1, &p1, &f2, &p2, true).unwrap();
+    // the template reaches the output (cross-attention), and the shared weights get gradient
+    let g = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+    let data = vm.data().lock().unwrap();
+    for k in [
+        "self_attn.WQ",
+        "self_attn.ffn.linear1.weight",
+        "encoder.self_posembed.position_embedding_head.0.weight",
+        "decoder.cross_attn.WV",
+    ] {
+        let s = g
+            .get(data[k].as_tensor())
+            .unwrap_or_else(|| panic!("no grad {k}"))
+            .abs()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(s > 0.0, "{k}: {s}");
+    }
+    drop(data);
+    // same seed, same weights ⇒ same training-mode output (dropout is seeded)
+    let (vm2, t2) = build(0);
+    for (k, v) in vm.data().lock().unwrap().iter() {
+        vm2.data().lock().unwrap()[k].set(v.as_tensor()).unwrap();
+    }
+    let (vm3, t3) = build(0);
+    for (k, v) in vm.data().lock().unwrap().iter() {
+        vm3.data().lock().unwrap()[k].set(v.as_tensor()).unwrap();
+    }
+    let a = flat(&t2.forward_t(&f1, &p1, &f2, &p2, true).unwrap());
+    let b = flat(&t3.forward_t(&f1, &p1, &f2, &p2, true).unwrap());
+    assert_eq!(a, b);
+    let e = flat(&t2.forward_t(&f1, &p1, &f2, &p2, false).unwrap());
+    assert_ne!(a, e, "dropout is active in training");
+}

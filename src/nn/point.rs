@@ -184,7 +184,7 @@ pub fn ball_query(
     radius: f32,
     k: usize,
 ) -> Result<(Vec<u32>, Vec<usize>)> {
-    if points.is_empty() || k == 0 || !(radius > 0.0) {
+    if points.is_empty() || k == 0 || radius.is_nan() || radius <= 0.0 {
         return Err(Error::invalid(
             "ball query needs points, k > 0 and radius > 0",
         ));

@@ -59,15 +59,16 @@ fn shared_mlp_eval_matches_manual_and_train_has_fd_gradients() {
     }
     let xv = var(x);
     let mut vars = vec![xv.clone()];
+    // weights, biases and BN affine parameters; running statistics do not enter a training-mode output
+    let data = vm.data().lock().unwrap();
     vars.extend(
-        vm.all_vars()
-            .into_iter()
-            .filter(|v| v.dims() != [5] || true),
+        data.iter()
+            .filter(|(k, _)| !k.contains("running_"))
+            .map(|(_, v)| v.clone()),
     );
-    let vars: Vec<_> = vars.into_iter().collect();
-    // running stats are vars too; FD on them is zero both ways in train mode
+    drop(data);
     let e = grad_check(
-        &vars[..1],
+        &vars,
         &|| mlp.forward_t(xv.as_tensor(), true).unwrap(),
         20,
         2,

@@ -77,37 +77,37 @@ pub fn sparse_conv(
     }
 }
 
-/// The composed path: one `index_select` of all pairs, one matmul per offset, one `index_add`.
+/// The composed path: per offset `index_select` → matmul, then one `cat` and one `index_add`.
+///
+/// Gathering per offset (rather than one gather of all pairs followed by `narrow`) keeps the backward at
+/// O(K·N·C) instead of O(K·pairs·C): candle's `narrow` backward pads every slice back to full size.
 fn conv_composed(x: &Tensor, w: &Tensor, map: &KernelMap, dir: Direction) -> Result<Tensor> {
     let (_, _, cout) = w.dims3()?;
     let n_out = map.n_out(dir);
     let dev = x.device();
-    let mut in_ids = Vec::with_capacity(map.num_pairs());
     let mut out_ids = Vec::with_capacity(map.num_pairs());
-    let mut spans = Vec::new();
+    let mut parts = Vec::new();
     for kk in 0..map.offsets.len() {
         let (i, o) = map.pairs(kk, dir);
-        if !i.is_empty() {
-            spans.push((kk, in_ids.len(), i.len()));
-            in_ids.extend_from_slice(i);
-            out_ids.extend_from_slice(o);
+        if i.is_empty() {
+            continue;
         }
+        out_ids.extend_from_slice(o);
+        // (P_k, Cin) @ (Cin, Cout) -> (P_k, Cout)
+        let g = if map.offsets[kk].identity {
+            x.clone()
+        } else {
+            x.index_select(&Tensor::from_slice(i, i.len(), dev)?, 0)?
+        };
+        parts.push(g.matmul(&w.get(kk)?)?);
     }
     let zeros = Tensor::zeros((n_out, cout), x.dtype(), dev)?;
-    if in_ids.is_empty() {
+    if parts.is_empty() {
         // keep the graph connected so that gradients are zeros rather than absent
         return Ok(zeros.broadcast_add(&((x.sum_all()? + w.sum_all()?)? * 0.0)?)?);
     }
-    let p = in_ids.len();
-    let in_ids = Tensor::from_vec(in_ids, p, dev)?;
+    let p = out_ids.len();
     let out_ids = Tensor::from_vec(out_ids, p, dev)?;
-    // (P, Cin)
-    let g = x.index_select(&in_ids, 0)?;
-    let mut parts = Vec::with_capacity(spans.len());
-    for &(kk, start, len) in &spans {
-        // (P_k, Cin) @ (Cin, Cout) -> (P_k, Cout)
-        parts.push(g.narrow(0, start, len)?.matmul(&w.get(kk)?)?);
-    }
     // (P, Cout)
     let r = Tensor::cat(&parts, 0)?;
     Ok(zeros.index_add(&out_ids, &r, 0)?)

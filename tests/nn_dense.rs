@@ -25,12 +25,13 @@ fn naive_conv3d(
     k: usize,
     p: usize,
 ) -> Vec<f64> {
-    let mut out = vec![0.0; b * o * d * h * w];
+    let (od, oh, ow) = (d + 2 * p - k + 1, h + 2 * p - k + 1, w + 2 * p - k + 1);
+    let mut out = vec![0.0; b * o * od * oh * ow];
     for bi in 0..b {
         for oc in 0..o {
-            for z in 0..d {
-                for y in 0..h {
-                    for xx in 0..w {
+            for z in 0..od {
+                for y in 0..oh {
+                    for xx in 0..ow {
                         let mut s = 0.0;
                         for ic in 0..c {
                             for a in 0..k {
@@ -59,7 +60,7 @@ fn naive_conv3d(
                                 }
                             }
                         }
-                        out[(((bi * o + oc) * d + z) * h + y) * w + xx] = s;
+                        out[(((bi * o + oc) * od + z) * oh + y) * ow + xx] = s;
                     }
                 }
             }
@@ -69,24 +70,37 @@ fn naive_conv3d(
 }
 
 #[test]
-fn conv3d_matches_naive_and_fd() {
+fn conv3d_fused_and_composed_match_naive_and_fd() {
     let mut r = rng(1);
-    for (k, p) in [(3usize, 1usize), (1, 0)] {
+    type Conv = fn(&Tensor, &Tensor, usize) -> gaptdar::Result<Tensor>;
+    let paths: [(&str, Conv); 2] = [("fused", conv3d), ("composed", conv3d_composed)];
+    for (k, p) in [(3usize, 1usize), (1, 0), (3, 0)] {
         let dims = (2, 3, 4, 5, 6);
         let x = rand_t(&mut r, &[2, 3, 4, 5, 6], DType::F64);
         let w = rand_t(&mut r, &[4, 3, k, k, k], DType::F64);
-        let y = conv3d(&x, &w, p).unwrap();
-        assert_eq!(y.dims(), &[2, 4, 4, 5, 6]);
         let want = naive_conv3d(&flat(&x), dims, &flat(&w), 4, k, p);
-        assert!(rel_err(&flat(&y), &want) < 1e-12, "k{k}");
-        let (xv, wv) = (var(x), var(w));
-        let e = grad_check(
-            &[xv.clone(), wv.clone()],
-            &|| conv3d(xv.as_tensor(), wv.as_tensor(), p).unwrap(),
-            25,
-            2,
+        for (name, f) in paths {
+            let y = f(&x, &w, p).unwrap();
+            let o = 4 + 2 * p - k + 1;
+            assert_eq!(y.dims(), &[2, 4, o, o + 1, o + 2]);
+            assert!(rel_err(&flat(&y), &want) < 1e-12, "{name} k{k} p{p}");
+            let (xv, wv) = (var(x.clone()), var(w.clone()));
+            let e = grad_check(
+                &[xv.clone(), wv.clone()],
+                &|| f(xv.as_tensor(), wv.as_tensor(), p).unwrap(),
+                25,
+                2,
+            );
+            assert!(e < 1e-6, "{name} k{k} p{p} fd {e}");
+        }
+        // f32 fused equals f32 composed
+        let (x32, w32) = (
+            x.to_dtype(DType::F32).unwrap(),
+            w.to_dtype(DType::F32).unwrap(),
         );
-        assert!(e < 1e-6, "conv3d k{k} fd {e}");
+        let a = flat(&conv3d(&x32, &w32, p).unwrap());
+        let b = flat(&conv3d_composed(&x32, &w32, p).unwrap());
+        assert!(rel_err(&a, &b) < 1e-5);
     }
 }
 

@@ -8,7 +8,8 @@ use serde::{Deserialize, Serialize};
 use crate::{Error, Result};
 
 /// Stride-1 3D cross-correlation of `x` (B, C, D, H, W) with `w` (O, C, kd, kh, kw), zero padding `pad` on every
-/// side: `kd` conv2d calls with the depth folded into the batch. Differentiable in `x` and `w`.
+/// side. Differentiable in `x` and `w`. On the CPU (f32/f64, cubic kernel) it runs a fused GEMM-per-tap kernel on
+/// a channels-last copy; elsewhere [`conv3d_composed`].
 ///
 /// ```
 /// use candle_core::{DType, Device, Tensor};
@@ -20,6 +21,30 @@ use crate::{Error, Result};
 /// assert_eq!(y.get(0).unwrap().get(0).unwrap().get(1).unwrap().get(1).unwrap().get(1).unwrap().to_scalar::<f32>().unwrap(), 54.0);
 /// ```
 pub fn conv3d(x: &Tensor, w: &Tensor, pad: usize) -> Result<Tensor> {
+    let (_, c, d, h, wd) = x.dims5()?;
+    let (_, wc, kd, kh, kw) = w.dims5()?;
+    let fused = x.device().is_cpu()
+        && matches!(x.dtype(), candle_core::DType::F32 | candle_core::DType::F64)
+        && x.dtype() == w.dtype()
+        && kd == kh
+        && kh == kw;
+    if !fused || wc != c || d + 2 * pad < kd || h + 2 * pad < kh || wd + 2 * pad < kw {
+        return conv3d_composed(x, w, pad);
+    }
+    // (B, C, D, H, W) -> (B, D+2p, H+2p, W+2p, C), channels last, zero padded
+    let xcl = x
+        .permute((0, 2, 3, 4, 1))?
+        .pad_with_zeros(1, pad, pad)?
+        .pad_with_zeros(2, pad, pad)?
+        .pad_with_zeros(3, pad, pad)?
+        .contiguous()?;
+    let y = xcl.apply_op2(&w.contiguous()?, super::conv3d_cpu::Conv3dValid)?;
+    // (B, D', H', W', O) -> (B, O, D', H', W')
+    Ok(y.permute((0, 4, 1, 2, 3))?)
+}
+
+/// [`conv3d`] composed from candle ops (any device): `kd` conv2d calls with the depth folded into the batch.
+pub fn conv3d_composed(x: &Tensor, w: &Tensor, pad: usize) -> Result<Tensor> {
     let (b, c, d, h, wd) = x.dims5()?;
     let (o, wc, kd, kh, kw) = w.dims5()?;
     if wc != c {

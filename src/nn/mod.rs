@@ -6,6 +6,7 @@
 //! code is ambiguous.
 
 pub mod attention;
+mod conv3d_cpu;
 pub mod dense3d;
 pub mod grid;
 pub mod point;

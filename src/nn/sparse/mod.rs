@@ -9,7 +9,7 @@
 mod coords;
 mod kmap;
 mod layers;
-mod ops;
+pub(crate) mod ops;
 mod tensor;
 
 pub use coords::{Coord, CoordSet, SparseContext};

@@ -126,17 +126,17 @@ impl Elem for f64 {
 
 /// A row-major matrix view `(rows, cols)` with element `(i, j)` at `i·rs + j·cs`.
 #[derive(Clone, Copy)]
-struct Mat<T> {
-    ptr: *const T,
-    rs: isize,
-    cs: isize,
+pub(crate) struct Mat<T> {
+    pub ptr: *const T,
+    pub rs: isize,
+    pub cs: isize,
 }
 
 /// `dst (m×n, row-major, contiguous) (+)= lhs (m×k) · rhs (k×n)`.
 ///
 /// # Safety
 /// The views must cover m×k and k×n elements and `dst` m×n.
-unsafe fn gemm_into<T: Elem>(
+pub(crate) unsafe fn gemm_into<T: Elem>(
     dst: &mut [T],
     accumulate: bool,
     m: usize,

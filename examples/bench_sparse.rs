@@ -31,6 +31,10 @@ struct Args {
     /// Skip the slow cases (ResUNet at 2.5 mm, UNet3D fwd+bwd).
     #[arg(long)]
     quick: bool,
+    /// Threads of candle's spinning barrier pool for element-wise ops (CANDLE_NUM_THREADS); 1 avoids it
+    /// competing with the rayon workers on a 2-core machine (see docs/benchmarks.md).
+    #[arg(long, default_value_t = 1)]
+    candle_threads: usize,
     /// Path of the sheet points.
     #[arg(
         long,
@@ -63,6 +67,7 @@ struct Case {
 struct Report {
     machine: String,
     threads: usize,
+    candle_threads: usize,
     loadavg_start: String,
     loadavg_end: String,
     matmul_peak_gflops: f64,
@@ -152,6 +157,7 @@ fn main() -> Result<()> {
     let args = Args::parse();
     let threads = 2;
     std::env::set_var("RAYON_NUM_THREADS", threads.to_string());
+    std::env::set_var("CANDLE_NUM_THREADS", args.candle_threads.to_string());
     rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build_global()
@@ -367,6 +373,7 @@ fn main() -> Result<()> {
                 std::thread::available_parallelism().map_or(0, |n| n.get())
             ),
             threads,
+            candle_threads: args.candle_threads,
             loadavg_start: load0,
             loadavg_end: load1,
             matmul_peak_gflops: peak,

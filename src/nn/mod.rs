@@ -12,3 +12,8 @@ pub mod grid;
 pub mod point;
 pub mod resunet;
 pub mod sparse;
+
+/// The code blocks of `docs/nn.md`, compiled and run as doc tests.
+#[cfg(doctest)]
+#[doc = include_str!("../../docs/nn.md")]
+pub struct NnGuideDocTests;

@@ -31,6 +31,9 @@ struct Args {
     /// Skip the slow cases (ResUNet at 2.5 mm, UNet3D fwd+bwd).
     #[arg(long)]
     quick: bool,
+    /// Only the single-layer sparse conv cases.
+    #[arg(long)]
+    conv_only: bool,
     /// Threads of candle's spinning barrier pool for element-wise ops (CANDLE_NUM_THREADS); 1 avoids it
     /// competing with the rayon workers on a 2-core machine (see docs/benchmarks.md).
     #[arg(long, default_value_t = 1)]
@@ -217,7 +220,12 @@ fn main() -> Result<()> {
             let w =
                 Var::from_tensor(&Tensor::ones((27, c, c), DType::F32, &dev)?.affine(0.01, 0.0)?)?;
             let r = Tensor::ones((n, c), DType::F32, &dev)?;
-            for path in [ConvPath::Fused, ConvPath::Composed] {
+            for (label, path, direct) in [
+                ("Fused", ConvPath::Fused, true),
+                ("Fused-GEMM", ConvPath::Fused, false),
+                ("Composed", ConvPath::Composed, true),
+            ] {
+                gaptdar::nn::sparse::set_direct_kernel(direct);
                 let fwd = time_ms(args.reps, || {
                     sparse_conv(
                         x.as_tensor(),
@@ -252,12 +260,12 @@ fn main() -> Result<()> {
                 })?;
                 let pairs = map.num_pairs();
                 let gf = 2.0 * (pairs * c * c) as f64 / (fwd * 1e-3) / 1e9;
-                let gemm_gf = if path == ConvPath::Fused {
+                let gemm_gf = if label == "Fused-GEMM" {
                     Some(gemm_only(&map, c, c, args.reps)?)
                 } else {
                     None
                 };
-                let name = format!("subm3 {c}->{c} {key} {voxel} {path:?}");
+                let name = format!("subm3 {c}->{c} {key} {voxel} {label}");
                 println!(
                     "{name:<44} {n:>7} {pairs:>8} {rb:>9.3} {fwd:>9.3} {fwd_rb:>11.3} {fb:>11.3} {gf:>8.1} {:>8}",
                     gemm_gf.map_or("-".into(), |g| format!("{g:.1}"))
@@ -279,10 +287,14 @@ fn main() -> Result<()> {
         }
     }
 
+    if args.conv_only {
+        return finish(args.json, cases, threads, args.candle_threads, load0, peak);
+    }
     println!(
         "\n{:<44} {:>7} {:>9} {:>11}",
         "network (fresh rulebooks each call)", "voxels", "fwd ms", "fwd+bwd ms"
     );
+    gaptdar::nn::sparse::set_direct_kernel(true);
     let vm = VarMap::new();
     let net = SparseResUNet::new(
         &ResUNetConfig::paper(),
@@ -363,9 +375,20 @@ fn main() -> Result<()> {
         gemm_only_gflops: None,
     });
 
+    finish(args.json, cases, threads, args.candle_threads, load0, peak)
+}
+
+fn finish(
+    json: Option<String>,
+    cases: Vec<Case>,
+    threads: usize,
+    candle_threads: usize,
+    load0: String,
+    peak: f64,
+) -> Result<()> {
     let load1 = loadavg();
     println!("\nload average: start {load0} / end {load1}");
-    if let Some(path) = args.json {
+    if let Some(path) = json {
         let rep = Report {
             machine: format!(
                 "{} ({} logical CPUs)",
@@ -373,7 +396,7 @@ fn main() -> Result<()> {
                 std::thread::available_parallelism().map_or(0, |n| n.get())
             ),
             threads,
-            candle_threads: args.candle_threads,
+            candle_threads: candle_threads,
             loadavg_start: load0,
             loadavg_end: load1,
             matmul_peak_gflops: peak,

@@ -241,6 +241,61 @@ fn naive_loops_all_kinds_and_kernels_both_paths() {
 }
 
 #[test]
+fn direct_f32_kernel_matches_naive_for_block_widths() {
+    // Cout multiples of 8 take the direct AVX2 kernel (8/16/32-column blocks, 24 = 16 + 8, 96 = 3 × 32)
+    let sites = random_sites(11, 257, 10);
+    let fine = Arc::new(CoordSet::new(sites, 1).unwrap());
+    let coarse = Arc::new(fine.downsample());
+    let mut r = rng(12);
+    for (cin, cout) in [(3usize, 8usize), (16, 24), (32, 32), (64, 64), (20, 96)] {
+        for (fset, cset, step, up) in [
+            (&fine, &fine, 1, false),
+            (&fine, &coarse, 2, false),
+            (&fine, &coarse, 2, true),
+        ] {
+            let map = Arc::new(KernelMap::build(fset, cset, step, 3).unwrap());
+            let dir = if up {
+                Direction::CoarseToFine
+            } else {
+                Direction::FineToCoarse
+            };
+            let x = rand_t(&mut r, &[map.n_in(dir), cin], DType::F64);
+            let w = rand_t(&mut r, &[27, cin, cout], DType::F64);
+            let want = naive(
+                fset.coords(),
+                cset.coords(),
+                step as i32,
+                3,
+                &flat(&x),
+                &flat(&w),
+                cin,
+                cout,
+                up,
+            );
+            let (x32, w32) = (
+                x.to_dtype(DType::F32).unwrap(),
+                w.to_dtype(DType::F32).unwrap(),
+            );
+            let got = flat(&sparse_conv(&x32, &w32, &map, dir, ConvPath::Fused).unwrap());
+            assert!(
+                rel_err(&got, &want) < 1e-5,
+                "cin {cin} cout {cout} step {step} up {up}: {}",
+                rel_err(&got, &want)
+            );
+            // and its backward (input gradient runs the same kernel with transposed weights)
+            let xv = candle_core::Var::from_tensor(&x32).unwrap();
+            let y = sparse_conv(xv.as_tensor(), &w32, &map, dir, ConvPath::Fused).unwrap();
+            let g = y.sum_all().unwrap().backward().unwrap();
+            let gx = flat(g.get(xv.as_tensor()).unwrap());
+            let xc = candle_core::Var::from_tensor(&x32).unwrap();
+            let yc = sparse_conv(xc.as_tensor(), &w32, &map, dir, ConvPath::Composed).unwrap();
+            let gc = yc.sum_all().unwrap().backward().unwrap();
+            assert!(rel_err(&gx, &flat(gc.get(xc.as_tensor()).unwrap())) < 1e-5);
+        }
+    }
+}
+
+#[test]
 fn batches_do_not_mix() {
     let mut sites = random_sites(3, 200, 10);
     sites.retain(|c| c[0] == 0);

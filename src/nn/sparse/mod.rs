@@ -7,6 +7,7 @@
 //! - [`sparse_conv`]: the raw op, on a composed candle path or a fused CPU path ([`ConvPath`]).
 
 mod coords;
+mod direct;
 mod kmap;
 mod layers;
 pub(crate) mod ops;
@@ -15,5 +16,5 @@ mod tensor;
 pub use coords::{Coord, CoordSet, SparseContext};
 pub use kmap::{kernel_offsets, Direction, KernelMap, OffsetPairs};
 pub use layers::{SparseBatchNorm, SparseConv3d, SparseConvTranspose3d};
-pub use ops::{sparse_conv, ConvPath};
+pub use ops::{set_direct_kernel, sparse_conv, ConvPath};
 pub use tensor::{voxelize_min_corner, SparseTensor, VoxelReduce, Voxelization};

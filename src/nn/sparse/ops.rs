@@ -113,12 +113,65 @@ fn conv_composed(x: &Tensor, w: &Tensor, map: &KernelMap, dir: Direction) -> Res
     Ok(zeros.index_add(&out_ids, &r, 0)?)
 }
 
+// 0 = not read yet, 1 = on, 2 = off
+static DIRECT: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(0);
+
+fn direct_kernel_enabled() -> bool {
+    use std::sync::atomic::Ordering;
+    match DIRECT.load(Ordering::Relaxed) {
+        1 => true,
+        2 => false,
+        _ => {
+            // GAPTDAR_SPARSE_GEMM=1 starts with gather → GEMM → scatter
+            let on = std::env::var_os("GAPTDAR_SPARSE_GEMM").is_none();
+            DIRECT.store(if on { 1 } else { 2 }, Ordering::Relaxed);
+            on
+        }
+    }
+}
+
+/// Switches the fused CPU path's direct f32 pair kernel on (default) or off (then every offset runs
+/// gather → GEMM → scatter). A process-wide benchmarking switch; results agree to f32 rounding.
+pub fn set_direct_kernel(enabled: bool) {
+    DIRECT.store(
+        if enabled { 1 } else { 2 },
+        std::sync::atomic::Ordering::Relaxed,
+    );
+}
+
 /// Element types of the fused kernels.
 pub(crate) trait Elem: Copy + Send + Sync + Default + std::ops::AddAssign + 'static {
     const ONE: Self;
+    /// `out[o] += x[i] · W` over the pairs with a direct kernel, W row-major (cin × cout); false if none applies.
+    #[allow(clippy::too_many_arguments)]
+    fn pairs_direct(
+        _x: &[Self],
+        _cin: usize,
+        _w: &[Self],
+        _cout: usize,
+        _ins: &[u32],
+        _outs: &[u32],
+        _out: &mut [Self],
+    ) -> bool {
+        false
+    }
 }
 impl Elem for f32 {
     const ONE: Self = 1.0;
+    fn pairs_direct(
+        x: &[f32],
+        cin: usize,
+        w: &[f32],
+        cout: usize,
+        ins: &[u32],
+        outs: &[u32],
+        out: &mut [f32],
+    ) -> bool {
+        if !direct_kernel_enabled() {
+            return false;
+        }
+        super::direct::pairs_f32(x, cin, w, cout, ins, outs, out)
+    }
 }
 impl Elem for f64 {
     const ONE: Self = 1.0;
@@ -215,6 +268,21 @@ fn fused_forward<T: Elem>(
     let cout = if transposed_w { a } else { b };
     let n_out = map.n_out(dir);
     let groups = assign_offsets(map, rayon::current_num_threads());
+    // row-major (K, cin, cout) weights for the direct kernel (a transposed copy when transposed_w)
+    let w_rm: std::borrow::Cow<[T]> = if transposed_w {
+        let k = map.offsets.len();
+        let mut t = vec![T::default(); k * a * b];
+        for kk in 0..k {
+            for i in 0..a {
+                for j in 0..b {
+                    t[kk * a * b + j * a + i] = w[kk * a * b + i * b + j];
+                }
+            }
+        }
+        std::borrow::Cow::Owned(t)
+    } else {
+        std::borrow::Cow::Borrowed(w)
+    };
     let rhs_of = |kk: usize| {
         let ptr = w[kk * a * b..].as_ptr();
         if transposed_w {
@@ -249,6 +317,10 @@ fn fused_forward<T: Elem>(
                     };
                     // SAFETY: x is n×cin, rhs cin×cout, out n×cout (identity ⇒ n_in = n_out).
                     unsafe { gemm_into(&mut out, true, n_out, cout, cin, lhs, rhs) };
+                    continue;
+                }
+                let wk = &w_rm[kk * cin * cout..(kk + 1) * cin * cout];
+                if T::pairs_direct(x, cin, wk, cout, ins, outs, &mut out) {
                     continue;
                 }
                 let p = ins.len();

@@ -396,7 +396,7 @@ fn finish(
                 std::thread::available_parallelism().map_or(0, |n| n.get())
             ),
             threads,
-            candle_threads: candle_threads,
+            candle_threads,
             loadavg_start: load0,
             loadavg_end: load1,
             matmul_peak_gflops: peak,

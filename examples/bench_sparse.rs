@@ -64,6 +64,12 @@ struct Case {
     fwd_gflops: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     gemm_only_gflops: Option<f64>,
+    /// Mean on-CPU ms of the forward on ONE thread (contention-free estimate).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    fwd_cpu_1thread_ms: Option<f64>,
+    /// Mean on-CPU ms of forward + backward on ONE thread.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    fwd_bwd_cpu_1thread_ms: Option<f64>,
 }
 
 #[derive(Serialize)]
@@ -91,6 +97,34 @@ fn time_ms(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
     }
     v.sort_by(|a, b| a.total_cmp(b));
     Ok(v[v.len() / 2])
+}
+
+/// On-CPU nanoseconds of the calling thread (`/proc/thread-self/schedstat`, field 1).
+fn thread_cpu_ns() -> Option<u64> {
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()
+}
+
+/// Mean on-CPU time (ms) of `f` run `n` times on one thread (a 1-thread rayon pool, candle's barrier pool off):
+/// time the thread was descheduled by other processes does not count, so this estimates an idle machine.
+fn cpu1_ms(
+    pool: &rayon::ThreadPool,
+    n: usize,
+    f: impl Fn() -> Result<()> + Send + Sync,
+) -> Result<f64> {
+    pool.install(|| {
+        f()?;
+        let t0 = thread_cpu_ns().context("no schedstat")?;
+        for _ in 0..n {
+            f()?;
+        }
+        let t1 = thread_cpu_ns().context("no schedstat")?;
+        Ok((t1 - t0) as f64 / n as f64 / 1e6)
+    })
 }
 
 fn loadavg() -> String {
@@ -189,7 +223,7 @@ fn main() -> Result<()> {
     };
 
     println!(
-        "\n{:<44} {:>7} {:>8} {:>9} {:>9} {:>11} {:>11} {:>8} {:>8}",
+        "\n{:<44} {:>7} {:>8} {:>9} {:>9} {:>11} {:>11} {:>8} {:>8} {:>9} {:>9}",
         "submanifold conv k3",
         "voxels",
         "pairs",
@@ -198,7 +232,9 @@ fn main() -> Result<()> {
         "fwd+rb ms",
         "fwd+bwd ms",
         "GFLOP/s",
-        "GEMM GF/s"
+        "GEMM GF/s",
+        "cpu1 fwd",
+        "cpu1 f+b"
     );
     for (key, voxel) in [
         ("points_4000", 0.025f32),
@@ -258,6 +294,28 @@ fn main() -> Result<()> {
                     (y * &r)?.sum_all()?.backward()?;
                     Ok(())
                 })?;
+                let one = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
+                let c1 = cpu1_ms(&one, 30, || {
+                    sparse_conv(
+                        x.as_tensor(),
+                        w.as_tensor(),
+                        &map,
+                        Direction::FineToCoarse,
+                        path,
+                    )?;
+                    Ok(())
+                })?;
+                let cb1 = cpu1_ms(&one, 15, || {
+                    let y = sparse_conv(
+                        x.as_tensor(),
+                        w.as_tensor(),
+                        &map,
+                        Direction::FineToCoarse,
+                        path,
+                    )?;
+                    (y * &r)?.sum_all()?.backward()?;
+                    Ok(())
+                })?;
                 let pairs = map.num_pairs();
                 let gf = 2.0 * (pairs * c * c) as f64 / (fwd * 1e-3) / 1e9;
                 let gemm_gf = if label == "Fused-GEMM" {
@@ -267,7 +325,7 @@ fn main() -> Result<()> {
                 };
                 let name = format!("subm3 {c}->{c} {key} {voxel} {label}");
                 println!(
-                    "{name:<44} {n:>7} {pairs:>8} {rb:>9.3} {fwd:>9.3} {fwd_rb:>11.3} {fb:>11.3} {gf:>8.1} {:>8}",
+                    "{name:<44} {n:>7} {pairs:>8} {rb:>9.3} {fwd:>9.3} {fwd_rb:>11.3} {fb:>11.3} {gf:>8.1} {:>8} {c1:>9.3} {cb1:>9.3}",
                     gemm_gf.map_or("-".into(), |g| format!("{g:.1}"))
                 );
                 cases.push(Case {
@@ -282,6 +340,8 @@ fn main() -> Result<()> {
                     pairs: Some(pairs),
                     fwd_gflops: Some(gf),
                     gemm_only_gflops: gemm_gf,
+                    fwd_cpu_1thread_ms: Some(c1),
+                    fwd_bwd_cpu_1thread_ms: Some(cb1),
                 });
             }
         }
@@ -319,8 +379,14 @@ fn main() -> Result<()> {
             y.features().sqr()?.mean_all()?.backward()?;
             Ok(())
         })?;
+        let one = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
+        let c1 = cpu1_ms(&one, 3, || {
+            let vox = voxelize_min_corner(&pts, voxel, DType::F32)?;
+            net.forward_t(vox.tensor(), false)?;
+            Ok(())
+        })?;
         let name = format!("ResUNet paper() points_4000 {voxel}");
-        println!("{name:<44} {n:>7} {fwd:>9.2} {fb:>11.2}");
+        println!("{name:<44} {n:>7} {fwd:>9.2} {fb:>11.2} {c1:>10.2}");
         cases.push(Case {
             name,
             active_voxels: n,
@@ -333,6 +399,8 @@ fn main() -> Result<()> {
             pairs: None,
             fwd_gflops: None,
             gemm_only_gflops: None,
+            fwd_cpu_1thread_ms: Some(c1),
+            fwd_bwd_cpu_1thread_ms: None,
         });
     }
 
@@ -355,9 +423,14 @@ fn main() -> Result<()> {
             Ok(())
         })?)
     };
+    let one = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
+    let c1 = cpu1_ms(&one, 1, || {
+        unet.forward(&x)?;
+        Ok(())
+    })?;
     let name = "UNet3D paper() 128ch 32^3".to_string();
     println!(
-        "{name:<44} {:>7} {fwd:>9.2} {:>11}",
+        "{name:<44} {:>7} {fwd:>9.2} {:>11} {c1:>10.2}",
         32 * 32 * 32,
         fb.map_or("-".into(), |v| format!("{v:.2}"))
     );
@@ -373,6 +446,8 @@ fn main() -> Result<()> {
         pairs: None,
         fwd_gflops: None,
         gemm_only_gflops: None,
+        fwd_cpu_1thread_ms: Some(c1),
+        fwd_bwd_cpu_1thread_ms: None,
     });
 
     finish(args.json, cases, threads, args.candle_threads, load0, peak)

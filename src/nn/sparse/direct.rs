@@ -47,7 +47,7 @@ pub(crate) fn pairs_f32(
 }
 
 /// Columns `col .. col + B` of `out[o] += x[i] · W` for all pairs, two pairs at a time (2·B/8 independent
-/// FMA chains).
+/// FMA chains), with explicit AVX2 intrinsics. B is 8, 16 or 32.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
@@ -61,47 +61,54 @@ unsafe fn block<const B: usize>(
     outs: &[u32],
     out: &mut [f32],
 ) {
+    use std::arch::x86_64::*;
+    const MAXV: usize = 4;
+    let nv = B / 8;
+    debug_assert!(nv >= 1 && nv <= MAXV);
     let n = ins.len().min(outs.len());
+    // bounds: every row index is checked once per pair; W needs cin rows of cout
+    assert!(w.len() >= cin * cout && col + B <= cout);
+    let wp = w.as_ptr().add(col);
     let mut p = 0;
-    while p + 1 < n {
-        let (i0, i1) = (ins[p] as usize, ins[p + 1] as usize);
-        let x0 = &x[i0 * cin..i0 * cin + cin];
-        let x1 = &x[i1 * cin..i1 * cin + cin];
-        let mut a0 = [0f32; B];
-        let mut a1 = [0f32; B];
+    while p < n {
+        let two = p + 1 < n;
+        let (i0, o0) = (ins[p] as usize, outs[p] as usize);
+        let (i1, o1) = if two {
+            (ins[p + 1] as usize, outs[p + 1] as usize)
+        } else {
+            (i0, o0)
+        };
+        assert!((i0.max(i1) + 1) * cin <= x.len() && (o0.max(o1) + 1) * cout <= out.len());
+        let x0 = x.as_ptr().add(i0 * cin);
+        let x1 = x.as_ptr().add(i1 * cin);
+        let mut a0 = [_mm256_setzero_ps(); MAXV];
+        let mut a1 = [_mm256_setzero_ps(); MAXV];
         for c in 0..cin {
-            let (v0, v1) = (x0[c], x1[c]);
-            let wr: &[f32; B] = (&w[c * cout + col..c * cout + col + B])
-                .try_into()
-                .unwrap_or(&[0.0; B]);
-            for j in 0..B {
-                a0[j] = v0.mul_add(wr[j], a0[j]);
-                a1[j] = v1.mul_add(wr[j], a1[j]);
+            let v0 = _mm256_broadcast_ss(&*x0.add(c));
+            let v1 = _mm256_broadcast_ss(&*x1.add(c));
+            let wr = wp.add(c * cout);
+            for v in 0..nv {
+                let wv = _mm256_loadu_ps(wr.add(8 * v));
+                a0[v] = _mm256_fmadd_ps(v0, wv, a0[v]);
+                a1[v] = _mm256_fmadd_ps(v1, wv, a1[v]);
             }
         }
-        for (o, a) in [(outs[p] as usize, &a0), (outs[p + 1] as usize, &a1)] {
-            let dst = &mut out[o * cout + col..o * cout + col + B];
-            for j in 0..B {
-                dst[j] += a[j];
+        let d0 = out.as_mut_ptr().add(o0 * cout + col);
+        for v in 0..nv {
+            _mm256_storeu_ps(
+                d0.add(8 * v),
+                _mm256_add_ps(_mm256_loadu_ps(d0.add(8 * v)), a0[v]),
+            );
+        }
+        if two {
+            let d1 = out.as_mut_ptr().add(o1 * cout + col);
+            for v in 0..nv {
+                _mm256_storeu_ps(
+                    d1.add(8 * v),
+                    _mm256_add_ps(_mm256_loadu_ps(d1.add(8 * v)), a1[v]),
+                );
             }
         }
         p += 2;
-    }
-    if p < n {
-        let i0 = ins[p] as usize;
-        let x0 = &x[i0 * cin..i0 * cin + cin];
-        let mut a0 = [0f32; B];
-        for c in 0..cin {
-            let v0 = x0[c];
-            let wr = &w[c * cout + col..c * cout + col + B];
-            for j in 0..B {
-                a0[j] = v0.mul_add(wr[j], a0[j]);
-            }
-        }
-        let o = outs[p] as usize;
-        let dst = &mut out[o * cout + col..o * cout + col + B];
-        for j in 0..B {
-            dst[j] += a0[j];
-        }
     }
 }

@@ -50,7 +50,7 @@ pub(crate) fn pairs_f32(
 /// FMA chains), with explicit AVX2 intrinsics. B is 8, 16 or 32.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-#[allow(clippy::too_many_arguments)]
+#[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
 unsafe fn block<const B: usize>(
     x: &[f32],
     cin: usize,
@@ -64,7 +64,7 @@ unsafe fn block<const B: usize>(
     use std::arch::x86_64::*;
     const MAXV: usize = 4;
     let nv = B / 8;
-    debug_assert!(nv >= 1 && nv <= MAXV);
+    debug_assert!((1..=MAXV).contains(&nv));
     let n = ins.len().min(outs.len());
     // bounds: every row index is checked once per pair; W needs cin rows of cout
     assert!(w.len() >= cin * cout && col + B <= cout);

@@ -71,6 +71,10 @@ impl KernelMap {
         let kvol = offs.len();
         let s = step as i32;
         let cs = coarse.coords();
+        // a submanifold map (same set, step 1) is symmetric: the pairs of offset −d are those of d swapped
+        // (kk ↔ kvol − 1 − kk), so only offsets kk ≤ centre are looked up
+        let symmetric = step == 1 && fine.id() == coarse.id();
+        let n_lookup = if symmetric { kvol / 2 + 1 } else { kvol };
         let n_chunks = (rayon::current_num_threads() * 4).max(1);
         let chunk = cs.len().div_ceil(n_chunks).max(256);
         let parts: Vec<Vec<(Vec<u32>, Vec<u32>)>> = cs
@@ -78,7 +82,7 @@ impl KernelMap {
             .enumerate()
             .map(|(ci, sites)| {
                 let base = (ci * chunk) as u32;
-                let mut local: Vec<(Vec<u32>, Vec<u32>)> = (0..kvol)
+                let mut local: Vec<(Vec<u32>, Vec<u32>)> = (0..n_lookup)
                     .map(|_| {
                         (
                             Vec::with_capacity(sites.len()),
@@ -88,7 +92,7 @@ impl KernelMap {
                     .collect();
                 for (j, c) in sites.iter().enumerate() {
                     let o = base + j as u32;
-                    for (kk, d) in offs.iter().enumerate() {
+                    for (kk, d) in offs.iter().enumerate().take(n_lookup) {
                         let q = [c[0], s * c[1] + d[0], s * c[2] + d[1], s * c[3] + d[2]];
                         if let Some(i) = fine.row(&q) {
                             local[kk].0.push(i);
@@ -104,6 +108,13 @@ impl KernelMap {
             for (kk, (f, c)) in part.into_iter().enumerate() {
                 offsets[kk].fine.extend_from_slice(&f);
                 offsets[kk].coarse.extend_from_slice(&c);
+            }
+        }
+        if symmetric {
+            for kk in 0..kvol / 2 {
+                let m = kvol - 1 - kk;
+                offsets[m].fine = offsets[kk].coarse.clone();
+                offsets[m].coarse = offsets[kk].fine.clone();
             }
         }
         if step == 1 && fine.id() == coarse.id() {

@@ -288,6 +288,7 @@ fn unet3d_paper_parameter_count_and_small_forward_backward() {
         num_groups: 2,
     };
     let net = UNet3D::new(&cfg, VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu)).unwrap();
+    seed_vars(&vm, 24, 0.5);
     let x = var(rand_t(&mut r, &[1, 2, 4, 4, 4], DType::F64));
     let mut vars = vec![x.clone()];
     vars.extend(vm.all_vars());

@@ -57,6 +57,8 @@ fn shared_mlp_eval_matches_manual_and_train_has_fd_gradients() {
             assert!((y[p * 4 + o] - want).abs() < 1e-12);
         }
     }
+    // FD on seeded weights (eval check above used the default BN parameters)
+    seed_vars(&vm, 21, 0.6);
     let xv = var(x);
     let mut vars = vec![xv.clone()];
     // weights, biases and BN affine parameters; running statistics do not enter a training-mode output
@@ -177,6 +179,7 @@ fn knn_interpolation_weights_and_set_abstraction_gradients() {
         VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu),
     )
     .unwrap();
+    seed_vars(&vm, 22, 0.6);
     let (centres, idx, f) = sa.forward_t(&x, &p, false).unwrap();
     assert_eq!((centres.len(), idx.len()), (30, 30));
     assert_eq!(f.dims(), &[30, 8]);
@@ -272,6 +275,7 @@ fn offset_attention_matches_formula_and_fd() {
         VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu).pp("a"),
     )
     .unwrap();
+    seed_vars(&vm, 23, 0.6);
     let mut r = rng(10);
     let (nq, nk, d) = (9, 7, 6);
     let q = rand_t(&mut r, &[1, nq, d], DType::F64);

@@ -88,3 +88,24 @@ pub fn grad_check(vars: &[Var], f: &dyn Fn() -> Tensor, probes: usize, seed: u64
 pub fn var(t: Tensor) -> Var {
     Var::from_tensor(&t.to_dtype(DType::F64).unwrap()).unwrap()
 }
+
+/// Overwrites every trainable variable of `vm` (not BN running statistics) with seeded uniform values in
+/// (−scale, scale): candle's VarMap initialisation is not seeded, and FD checks through ReLUs must not depend
+/// on an unseeded draw landing next to a kink.
+pub fn seed_vars(vm: &candle_nn::VarMap, seed: u64, scale: f64) {
+    let mut r = rng(seed);
+    let data = vm.data().lock().unwrap();
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    for k in names {
+        if k.contains("running_") {
+            continue;
+        }
+        let v = &data[k];
+        let t = (rand_t(&mut r, v.dims(), DType::F64) * scale)
+            .unwrap()
+            .to_dtype(v.dtype())
+            .unwrap();
+        v.set(&t).unwrap();
+    }
+}

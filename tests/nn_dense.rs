@@ -261,6 +261,7 @@ fn unet3d_paper_parameter_count_and_small_forward_backward() {
         VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu),
     )
     .unwrap();
+    seed_vars(&vm, 25, 0.05);
     let mut r = rng(8);
     let x = rand_t(&mut r, &[1, 32, 8, 8, 8], DType::F32);
     let y = net.forward(&x).unwrap();

@@ -1,0 +1,19 @@
+//! Network building blocks shared by the models: sparse 3D convolution and the sparse ResUNet, dense 3D ops and
+//! the UNet3D, grid ops (scatter-max, trilinear sampling), point blocks and attention.
+//!
+//! Every op here is differentiable with respect to its floating-point inputs and checked in `tests/nn_*.rs`
+//! against naive loops and f64 finite differences. See `docs/nn.md` for the decisions taken where the upstream
+//! code is ambiguous.
+
+pub mod attention;
+mod conv3d_cpu;
+pub mod dense3d;
+pub mod grid;
+pub mod point;
+pub mod resunet;
+pub mod sparse;
+
+/// The code blocks of `docs/nn.md`, compiled and run as doc tests.
+#[cfg(doctest)]
+#[doc = include_str!("../../docs/nn.md")]
+pub struct NnGuideDocTests;

@@ -9,6 +9,7 @@ pub mod error;
 pub mod geom;
 pub mod hub;
 pub mod metrics;
+pub mod models;
 pub mod nn;
 pub mod track;
 

@@ -1,0 +1,722 @@
+//! GarmentTracking (Xue et al., CVPR 2023): category-level garment pose tracking by inter-frame fusion, NOCS
+//! refinement and a canonical-to-task-space warp field.
+//!
+//! The file follows the released pipeline (`networks/tracking_network.py::GarmentTrackingPipeline`, facts in
+//! `../shared/notes/garmenttracking.md` §2) in its order:
+//! - **Stage 1 — NOCS predictor**: one sparse ResUNet shared by frames k and k+1 (RGB features, 2.5 mm voxels);
+//!   a fusion transformer whose template is frame k with `[xyz, previous NOCS]` as positional embedding and
+//!   whose search is frame k+1 with its xyz; a fused-feature MLP 64→128→128; a NOCS head 128→128→128→192 that
+//!   classifies each axis into 64 bins (`clamp(trunc(p·63), 0, 63)`, decoded `idx/63`).
+//! - **Stage 2 — NOCS refiner**: a point MiniPointNet over `[nocs, pos, logits.detach(), feature.detach()]`
+//!   gives Δlogits; a mesh MiniPointNet over the mesh NOCS queries gives a per-axis scale and offset about 0.5.
+//! - **Stage 3 — warp field**: per-point `[feature | offset inside its voxel | pos]` → MLP → scatter-max into a
+//!   32³ NOCS volume → UNet3D → trilinear sampling at the mesh NOCS queries → MLP → the task-space position of
+//!   each query.
+//! - **Loss**: `CE + CE(refined) + 10·MSE(mesh NOCS) + 10·MSE(warp)`; stage 3 is teacher-forced with GT NOCS.
+//!
+//! Deviation (docs/models.md): the released code samples the volume with query x on the volume's last axis
+//! (NOCS z); here each query axis samples its own axis. Checkpoints of the original code therefore do not load.
+
+use crate::nn::attention::FusionTransformer;
+use crate::nn::dense3d::{UNet3D, UNet3DConfig};
+use crate::nn::grid::{grid_index, scatter_max_volume, trilinear_sample};
+use crate::nn::point::{MlpOrder, PointNet, SharedMlp};
+use crate::nn::resunet::{ResUNetConfig, SparseResUNet};
+use crate::nn::sparse::{VoxelReduce, Voxelization};
+use crate::track::{Observation, PoseTracker, Prediction};
+use crate::{Error, Result};
+use candle_core::{DType, Device, Module, Tensor};
+use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
+
+/// The model name stored in `config.json`.
+pub const MODEL_NAME: &str = "garmenttracking";
+
+/// Configuration; mirrors `config.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Config {
+    /// Always `"garmenttracking"`: a checkpoint of another model is refused by name.
+    pub model: String,
+    /// Points per frame (the transformer needs exactly this many).
+    pub num_points: usize,
+    /// Mesh NOCS queries per frame.
+    pub num_mesh_queries: usize,
+    /// Voxel edge of the sparse backbone, metres.
+    pub voxel_size: f32,
+    pub backbone: ResUNetConfig,
+    /// Transformer width (= backbone output channels).
+    pub d_model: usize,
+    pub ffn_hidden: usize,
+    pub dropout: f64,
+    /// Fused per-point feature width.
+    pub feature_dim: usize,
+    /// NOCS bins per axis.
+    pub nocs_bins: usize,
+    /// Refiner widths: point MiniPointNet, mesh MiniPointNet, mesh global MiniPointNet, the two heads' hidden.
+    pub refiner_point: [usize; 3],
+    pub refiner_mesh: [usize; 3],
+    pub refiner_mesh_global: [usize; 3],
+    pub refiner_point_head: [usize; 2],
+    pub refiner_mesh_head: [usize; 2],
+    /// Warp-field volume edge (voxels per axis).
+    pub volume_size: usize,
+    /// Per-point MLP before the scatter: hidden width (its output is `unet.in_channels`).
+    pub volume_hidden: usize,
+    pub unet: UNet3DConfig,
+    /// Warp decoder hidden widths.
+    pub warp_hidden: [usize; 2],
+    /// Loss weights: CE, refined CE, mesh NOCS MSE, warp MSE.
+    pub loss_weights: [f64; 4],
+}
+
+impl Config {
+    /// The released code's settings.
+    pub fn paper() -> Self {
+        Config {
+            model: MODEL_NAME.into(),
+            num_points: 4000,
+            num_mesh_queries: 6000,
+            voxel_size: 0.0025,
+            backbone: ResUNetConfig::paper(),
+            d_model: 64,
+            ffn_hidden: 64,
+            dropout: 0.1,
+            feature_dim: 128,
+            nocs_bins: 64,
+            refiner_point: [256, 256, 1024],
+            refiner_mesh: [64, 128, 1024],
+            refiner_mesh_global: [512, 512, 1024],
+            refiner_point_head: [1024, 512],
+            refiner_mesh_head: [512, 256],
+            volume_size: 32,
+            volume_hidden: 256,
+            unet: UNet3DConfig::paper(),
+            warp_hidden: [256, 256],
+            loss_weights: [1.0, 1.0, 10.0, 10.0],
+        }
+    }
+
+    /// A CPU preset: 1000 points, 2000 queries, 5 mm voxels, narrow layers and a 16³ volume (docs/models.md has
+    /// the measurements behind it).
+    pub fn tiny() -> Self {
+        let mut backbone = ResUNetConfig::small();
+        backbone.out_channels = 32;
+        Config {
+            model: MODEL_NAME.into(),
+            num_points: 1000,
+            num_mesh_queries: 2000,
+            voxel_size: 0.005,
+            backbone,
+            d_model: 32,
+            ffn_hidden: 32,
+            dropout: 0.0,
+            feature_dim: 64,
+            nocs_bins: 64,
+            refiner_point: [64, 64, 256],
+            refiner_mesh: [32, 64, 256],
+            refiner_mesh_global: [128, 128, 256],
+            refiner_point_head: [256, 128],
+            refiner_mesh_head: [128, 64],
+            volume_size: 16,
+            volume_hidden: 64,
+            unet: UNet3DConfig {
+                in_channels: 32,
+                out_channels: 32,
+                f_maps: 8,
+                num_levels: 3,
+                num_groups: 4,
+            },
+            warp_hidden: [64, 64],
+            loss_weights: [1.0, 1.0, 10.0, 10.0],
+        }
+    }
+
+    fn check(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::Config(format!("garmenttracking config: {m}")));
+        if self.model != MODEL_NAME {
+            return bad(format!("model is {:?}", self.model));
+        }
+        if self.backbone.out_channels != self.d_model {
+            return bad(format!(
+                "backbone out_channels {} must equal d_model {}",
+                self.backbone.out_channels, self.d_model
+            ));
+        }
+        if self.nocs_bins < 2
+            || self.volume_size < 2
+            || self.num_points == 0
+            || self.num_mesh_queries == 0
+        {
+            return bad("bins, volume size, points and queries must be positive".into());
+        }
+        Ok(())
+    }
+}
+
+// ---------------------------------------------------------------------------------------------------------------
+// NOCS bins
+// ---------------------------------------------------------------------------------------------------------------
+
+/// Bin of a NOCS coordinate: `clamp(trunc(p·(bins−1)), 0, bins−1)` (VirtualGrid with grid points on [0,1]).
+pub fn nocs_bin(p: f32, bins: usize) -> usize {
+    let b = (p * (bins - 1) as f32).trunc();
+    if b.is_nan() {
+        return 0;
+    }
+    (b.max(0.0) as usize).min(bins - 1)
+}
+
+/// Decodes logits (B, N, bins, 3) by argmax to NOCS `idx / (bins − 1)`, (B, N, 3).
+pub fn decode_bins(logits: &Tensor) -> Result<Tensor> {
+    let bins = logits.dim(2)?;
+    let idx = logits.argmax(2)?.to_dtype(DType::F32)?;
+    Ok((idx / (bins - 1) as f64)?)
+}
+
+/// Mean cross-entropy over points × axes of logits (B, N, bins, 3) against NOCS targets (B·N rows).
+fn bin_cross_entropy(logits: &Tensor, target: &[[f32; 3]]) -> Result<Tensor> {
+    let (b, n, bins, _) = logits.dims4()?;
+    let mut onehot = vec![0f32; b * n * bins * 3];
+    for (i, t) in target.iter().enumerate() {
+        for (a, &v) in t.iter().enumerate() {
+            onehot[(i * bins + nocs_bin(v, bins)) * 3 + a] = 1.0;
+        }
+    }
+    let onehot = Tensor::from_vec(onehot, (b, n, bins, 3), logits.device())?;
+    let logp = candle_nn::ops::log_softmax(logits, 2)?;
+    Ok((logp.mul(&onehot)?.sum_all()?.neg()? / (b * n * 3) as f64)?)
+}
+
+fn rows(t: &[[f32; 3]], b: usize, dev: &Device) -> Result<Tensor> {
+    let n = t.len() / b.max(1);
+    Ok(Tensor::from_vec(
+        t.iter().flatten().copied().collect::<Vec<f32>>(),
+        (b, n, 3),
+        dev,
+    )?)
+}
+
+fn to_rows(t: &Tensor) -> Result<Vec<[f32; 3]>> {
+    let v = t.flatten_all()?.to_vec1::<f32>()?;
+    Ok(v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
+}
+
+// ---------------------------------------------------------------------------------------------------------------
+// Inputs
+// ---------------------------------------------------------------------------------------------------------------
+
+/// A batch of `B` frame pairs (k, k+1), each with exactly `num_points` points and `num_mesh_queries` queries;
+/// rows are flattened batch-major.
+#[derive(Debug, Clone, Default)]
+pub struct Batch {
+    pub batch_size: usize,
+    pub pos1: Vec<[f32; 3]>,
+    pub rgb1: Vec<[f32; 3]>,
+    /// Frame k's NOCS (augmented GT in training, the previous prediction in tracking).
+    pub nocs1: Vec<[f32; 3]>,
+    pub pos2: Vec<[f32; 3]>,
+    pub rgb2: Vec<[f32; 3]>,
+    /// The mesh NOCS queries fed to the refiner (scale-perturbed GT in training).
+    pub mesh_nocs: Vec<[f32; 3]>,
+    /// Targets (training only): frame k+1's GT point NOCS, the GT mesh NOCS, their task-space positions.
+    pub gt_nocs2: Vec<[f32; 3]>,
+    pub gt_mesh_nocs: Vec<[f32; 3]>,
+    pub gt_mesh_points: Vec<[f32; 3]>,
+}
+
+impl Batch {
+    fn check(&self, cfg: &Config, targets: bool) -> Result<()> {
+        let (b, n, m) = (self.batch_size, cfg.num_points, cfg.num_mesh_queries);
+        let mut parts = vec![
+            ("pos1", self.pos1.len(), b * n),
+            ("rgb1", self.rgb1.len(), b * n),
+            ("nocs1", self.nocs1.len(), b * n),
+            ("pos2", self.pos2.len(), b * n),
+            ("rgb2", self.rgb2.len(), b * n),
+            ("mesh_nocs", self.mesh_nocs.len(), b * m),
+        ];
+        if targets {
+            parts.push(("gt_nocs2", self.gt_nocs2.len(), b * n));
+            parts.push(("gt_mesh_nocs", self.gt_mesh_nocs.len(), b * m));
+            parts.push(("gt_mesh_points", self.gt_mesh_points.len(), b * m));
+        }
+        if b == 0 {
+            return Err(Error::invalid("empty batch"));
+        }
+        for (name, got, want) in parts {
+            if got != want {
+                return Err(Error::invalid(format!(
+                    "batch {name}: {got} rows, expected {want} ({b} × config)"
+                )));
+            }
+        }
+        for (name, v) in [
+            ("pos1", &self.pos1),
+            ("pos2", &self.pos2),
+            ("nocs1", &self.nocs1),
+            ("mesh_nocs", &self.mesh_nocs),
+        ] {
+            if let Some(i) = v.iter().position(|p| !p.iter().all(|x| x.is_finite())) {
+                return Err(Error::invalid(format!(
+                    "batch {name}: row {i} is not finite"
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The named loss terms of one training step (weighted sum in `total`).
+#[derive(Debug, Clone)]
+pub struct Losses {
+    pub total: Tensor,
+    pub nocs_ce: f32,
+    pub refined_ce: f32,
+    pub mesh_mse: f32,
+    pub warp_mse: f32,
+}
+
+/// What the network predicts for a batch.
+#[derive(Debug, Clone)]
+pub struct Output {
+    /// (B, N, bins, 3) stage-1 logits and their refinement.
+    pub logits: Tensor,
+    pub refined_logits: Tensor,
+    /// (B, M, 3) refined mesh NOCS.
+    pub refined_mesh_nocs: Tensor,
+    /// (B, N, 128) fused features.
+    pub features: Tensor,
+}
+
+// ---------------------------------------------------------------------------------------------------------------
+// Stage 1: NOCS predictor
+// ---------------------------------------------------------------------------------------------------------------
+
+#[derive(Debug, Clone)]
+struct NocsPredictor {
+    backbone: SparseResUNet,
+    transformer: FusionTransformer,
+    fea_layer: SharedMlp,
+    nocs_layer: SharedMlp,
+}
+
+impl NocsPredictor {
+    fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        let f = cfg.feature_dim;
+        Ok(Self {
+            backbone: SparseResUNet::new(&cfg.backbone, vb.pp("backbone"))?,
+            transformer: FusionTransformer::new(
+                cfg.d_model,
+                cfg.ffn_hidden,
+                cfg.dropout,
+                0,
+                vb.pp("transformer"),
+            )?,
+            // Linear → ReLU → BN, plain last layer (GarmentTracking's MLP).
+            fea_layer: SharedMlp::new(
+                &[cfg.d_model, f, f],
+                MlpOrder::ReluBn,
+                true,
+                vb.pp("fea_layer"),
+            )?,
+            nocs_layer: SharedMlp::new(
+                &[f, f, f, 3 * cfg.nocs_bins],
+                MlpOrder::ReluBn,
+                true,
+                vb.pp("nocs_layer"),
+            )?,
+        })
+    }
+
+    /// Per-point backbone features (B, N, d) of one frame.
+    fn frame_features(
+        &self,
+        cfg: &Config,
+        pos: &[[f32; 3]],
+        rgb: &[[f32; 3]],
+        b: usize,
+        dev: &Device,
+        train: bool,
+    ) -> Result<Tensor> {
+        let n = pos.len() / b;
+        let batch: Vec<u32> = (0..pos.len()).map(|i| (i / n) as u32).collect();
+        let feats = rows(rgb, 1, dev)?.squeeze(0)?;
+        let vox = Voxelization::new(
+            pos,
+            Some(&batch),
+            &feats,
+            cfg.voxel_size,
+            [0.0; 3],
+            VoxelReduce::Mean,
+        )?;
+        let out = self.backbone.forward_t(vox.tensor(), train)?;
+        // (B·N, d) -> (B, N, d)
+        Ok(vox
+            .to_points(out.features())?
+            .reshape((b, n, cfg.d_model))?)
+    }
+
+    /// (logits (B, N, bins, 3), fused features (B, N, f)).
+    fn forward(
+        &self,
+        cfg: &Config,
+        x: &Batch,
+        dev: &Device,
+        train: bool,
+    ) -> Result<(Tensor, Tensor)> {
+        let b = x.batch_size;
+        let f1 = self.frame_features(cfg, &x.pos1, &x.rgb1, b, dev, train)?;
+        let f2 = self.frame_features(cfg, &x.pos2, &x.rgb2, b, dev, train)?;
+        // Template position = [xyz, previous NOCS] (B, N, 6); search position = xyz (B, N, 3).
+        let p1 = Tensor::cat(&[rows(&x.pos1, b, dev)?, rows(&x.nocs1, b, dev)?], 2)?;
+        let p2 = rows(&x.pos2, b, dev)?;
+        let fused = self.transformer.forward_t(&f1, &p1, &f2, &p2, train)?;
+        let features = self.fea_layer.forward_t(&fused, train)?;
+        let logits = self.nocs_layer.forward_t(&features, train)?;
+        // (B, N, bins·3) -> (B, N, bins, 3): the flat index is bin·3 + axis.
+        let logits = logits.reshape((b, cfg.num_points, cfg.nocs_bins, 3))?;
+        Ok((logits, features))
+    }
+}
+
+// ---------------------------------------------------------------------------------------------------------------
+// Stage 2: NOCS refiner
+// ---------------------------------------------------------------------------------------------------------------
+
+#[derive(Debug, Clone)]
+struct Refiner {
+    point_net: PointNet,
+    mesh_net: PointNet,
+    mesh_global_net: PointNet,
+    point_head: SharedMlp,
+    mesh_head: SharedMlp,
+}
+
+impl Refiner {
+    fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        let [p1, _, pg] = cfg.refiner_point;
+        let [m1, _, mg] = cfg.refiner_mesh;
+        let point_in = 3 + 3 + 3 * cfg.nocs_bins + cfg.feature_dim;
+        let mesh_global_in = mg + m1 + pg;
+        let [h1, h2] = cfg.refiner_point_head;
+        let [k1, k2] = cfg.refiner_mesh_head;
+        let [_, _, mgg] = cfg.refiner_mesh_global;
+        Ok(Self {
+            point_net: PointNet::new(
+                &[point_in, cfg.refiner_point[0], cfg.refiner_point[1], pg],
+                vb.pp("point_net"),
+            )?,
+            mesh_net: PointNet::new(&[3, m1, cfg.refiner_mesh[1], mg], vb.pp("mesh_net"))?,
+            mesh_global_net: PointNet::new(
+                &[
+                    mesh_global_in,
+                    cfg.refiner_mesh_global[0],
+                    cfg.refiner_mesh_global[1],
+                    mgg,
+                ],
+                vb.pp("mesh_global_net"),
+            )?,
+            point_head: SharedMlp::new(
+                &[pg + p1 + mgg, h1, h2, 3 * cfg.nocs_bins],
+                MlpOrder::BnRelu,
+                true,
+                vb.pp("point_head"),
+            )?,
+            mesh_head: SharedMlp::new(
+                &[mgg, k1, k2, 6],
+                MlpOrder::BnRelu,
+                true,
+                vb.pp("mesh_head"),
+            )?,
+        })
+    }
+
+    /// (refined logits (B, N, bins, 3), refined mesh NOCS (B, M, 3)).
+    fn forward(
+        &self,
+        cfg: &Config,
+        logits: &Tensor,
+        features: &Tensor,
+        x: &Batch,
+        dev: &Device,
+        train: bool,
+    ) -> Result<(Tensor, Tensor)> {
+        let (b, n, bins, _) = logits.dims4()?;
+        let m = cfg.num_mesh_queries;
+        let logits_d = logits.detach();
+        let nocs = decode_bins(&logits_d)?;
+        let pos2 = rows(&x.pos2, b, dev)?;
+        // Point input (B, N, 3 + 3 + bins·3 + f).
+        let pin = Tensor::cat(
+            &[
+                nocs,
+                pos2,
+                logits_d.reshape((b, n, bins * 3))?,
+                features.detach(),
+            ],
+            2,
+        )?;
+        let (pglobal, ppoint) = self.point_net.forward_t(&pin, train)?;
+        let q = rows(&x.mesh_nocs, b, dev)?;
+        let (mglobal, mpoint) = self.mesh_net.forward_t(&q, train)?;
+        // Mesh dense (B, M, mg + m1 + pg): its own global, its point feature, the point global (not detached).
+        let mdense = Tensor::cat(
+            &[
+                mglobal
+                    .unsqueeze(1)?
+                    .broadcast_as((b, m, mglobal.dim(1)?))?,
+                mpoint,
+                pglobal
+                    .unsqueeze(1)?
+                    .broadcast_as((b, m, pglobal.dim(1)?))?,
+            ],
+            2,
+        )?;
+        let (mesh_global, _) = self.mesh_global_net.forward_t(&mdense, train)?;
+        // Point refinement input (B, N, pg + p1 + mgg).
+        let pdense = Tensor::cat(
+            &[
+                pglobal
+                    .unsqueeze(1)?
+                    .broadcast_as((b, n, pglobal.dim(1)?))?,
+                ppoint,
+                mesh_global
+                    .detach()
+                    .unsqueeze(1)?
+                    .broadcast_as((b, n, mesh_global.dim(1)?))?,
+            ],
+            2,
+        )?;
+        let delta = self
+            .point_head
+            .forward_t(&pdense, train)?
+            .reshape((b, n, bins, 3))?;
+        let refined = (logits_d + delta)?;
+        // (B, 6) -> offset (B, 1, 3), scale (B, 1, 3); q' = (q − 0.5)·scale + 0.5 + offset (raw scale, as released).
+        let os = self.mesh_head.forward_t(&mesh_global, train)?;
+        let offset = os.narrow(1, 0, 3)?.unsqueeze(1)?;
+        let scale = os.narrow(1, 3, 3)?.unsqueeze(1)?;
+        let qref = ((q - 0.5)?.broadcast_mul(&scale)? + 0.5)?.broadcast_add(&offset)?;
+        Ok((refined, qref))
+    }
+}
+
+// ---------------------------------------------------------------------------------------------------------------
+// Stage 3: warp field
+// ---------------------------------------------------------------------------------------------------------------
+
+#[derive(Debug, Clone)]
+struct WarpField {
+    point_mlp: SharedMlp,
+    unet: UNet3D,
+    decoder: SharedMlp,
+}
+
+impl WarpField {
+    fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        let c = cfg.unet.in_channels;
+        Ok(Self {
+            point_mlp: SharedMlp::new(
+                &[cfg.feature_dim + 6, cfg.volume_hidden, c],
+                MlpOrder::BnRelu,
+                true,
+                vb.pp("point_mlp"),
+            )?,
+            unet: UNet3D::new(&cfg.unet, vb.pp("unet"))?,
+            decoder: SharedMlp::new(
+                &[
+                    cfg.unet.out_channels,
+                    cfg.warp_hidden[0],
+                    cfg.warp_hidden[1],
+                    3,
+                ],
+                MlpOrder::BnRelu,
+                true,
+                vb.pp("decoder"),
+            )?,
+        })
+    }
+
+    /// Task-space positions (B, M, 3) of `queries` (B·M NOCS rows), from features placed at `point_nocs`.
+    #[allow(clippy::too_many_arguments)]
+    fn forward(
+        &self,
+        cfg: &Config,
+        features: &Tensor,
+        point_nocs: &[[f32; 3]],
+        pos2: &[[f32; 3]],
+        queries: &[[f32; 3]],
+        b: usize,
+        dev: &Device,
+        train: bool,
+    ) -> Result<Tensor> {
+        let d = cfg.volume_size;
+        let n = point_nocs.len() / b;
+        let batch: Vec<u32> = (0..point_nocs.len()).map(|i| (i / n) as u32).collect();
+        let index = grid_index(point_nocs, Some(&batch), d)?;
+        // Offset of each point from its voxel's grid point, p − idx/(d−1).
+        let offsets: Vec<[f32; 3]> = point_nocs
+            .iter()
+            .map(|p| p.map(|x| x - nocs_bin(x, d) as f32 / (d - 1) as f32))
+            .collect();
+        let per_point = Tensor::cat(
+            &[
+                features.clone(),
+                rows(&offsets, b, dev)?,
+                rows(pos2, b, dev)?,
+            ],
+            2,
+        )?;
+        let h = self.point_mlp.forward_t(&per_point, train)?;
+        let c = h.dim(2)?;
+        // (B, N, C) -> (B·N, C) -> volume (B, C, d, d, d) indexed [b, c, ix, iy, iz].
+        let volume = scatter_max_volume(&h.reshape((b * n, c))?, &index, b, d)?;
+        let volume = self.unet.forward(&volume)?;
+        // grid_sample's x reads the last axis (iz): pass (z, y, x) so every query axis reads its own axis.
+        let grid: Vec<[f32; 3]> = queries
+            .iter()
+            .map(|q| [q[2] * 2.0 - 1.0, q[1] * 2.0 - 1.0, q[0] * 2.0 - 1.0])
+            .collect();
+        let sampled = trilinear_sample(&volume, &rows(&grid, b, dev)?)?;
+        self.decoder.forward_t(&sampled, train)
+    }
+}
+
+// ---------------------------------------------------------------------------------------------------------------
+// The model
+// ---------------------------------------------------------------------------------------------------------------
+
+/// GarmentTracking: stage 1 + refiner + warp field.
+#[derive(Debug, Clone)]
+pub struct GarmentTracking {
+    cfg: Config,
+    predictor: NocsPredictor,
+    refiner: Refiner,
+    warp: WarpField,
+    device: Device,
+}
+
+impl GarmentTracking {
+    /// Builds the network; tensor names are `predictor.*`, `refiner.*`, `warp.*`.
+    pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        cfg.check()?;
+        Ok(Self {
+            cfg: cfg.clone(),
+            predictor: NocsPredictor::new(cfg, vb.pp("predictor"))?,
+            refiner: Refiner::new(cfg, vb.pp("refiner"))?,
+            warp: WarpField::new(cfg, vb.pp("warp"))?,
+            device: vb.device().clone(),
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &Config {
+        &self.cfg
+    }
+
+    /// Stages 1 and 2.
+    pub fn forward(&self, x: &Batch, train: bool) -> Result<Output> {
+        x.check(&self.cfg, false)?;
+        let (logits, features) = self.predictor.forward(&self.cfg, x, &self.device, train)?;
+        let (refined_logits, refined_mesh_nocs) =
+            self.refiner
+                .forward(&self.cfg, &logits, &features, x, &self.device, train)?;
+        Ok(Output {
+            logits,
+            refined_logits,
+            refined_mesh_nocs,
+            features,
+        })
+    }
+
+    /// Task-space positions (B, M, 3) of mesh NOCS `queries` given stage-1 `features` placed at `point_nocs`.
+    pub fn warp(
+        &self,
+        features: &Tensor,
+        point_nocs: &[[f32; 3]],
+        pos2: &[[f32; 3]],
+        queries: &[[f32; 3]],
+        train: bool,
+    ) -> Result<Tensor> {
+        let b = features.dim(0)?;
+        self.warp.forward(
+            &self.cfg,
+            features,
+            point_nocs,
+            pos2,
+            queries,
+            b,
+            &self.device,
+            train,
+        )
+    }
+
+    /// The training loss, stage 3 teacher-forced with GT point and mesh NOCS.
+    pub fn forward_train(&self, x: &Batch) -> Result<Losses> {
+        x.check(&self.cfg, true)?;
+        let out = self.forward(x, true)?;
+        let b = x.batch_size;
+        let ce = bin_cross_entropy(&out.logits, &x.gt_nocs2)?;
+        let rce = bin_cross_entropy(&out.refined_logits, &x.gt_nocs2)?;
+        let mesh = candle_nn::loss::mse(
+            &out.refined_mesh_nocs,
+            &rows(&x.gt_mesh_nocs, b, &self.device)?,
+        )?;
+        let warped = self.warp(&out.features, &x.gt_nocs2, &x.pos2, &x.gt_mesh_nocs, true)?;
+        let warp = candle_nn::loss::mse(&warped, &rows(&x.gt_mesh_points, b, &self.device)?)?;
+        let [w0, w1, w2, w3] = self.cfg.loss_weights;
+        let total = ((((&ce * w0)? + (&rce * w1)?)? + (&mesh * w2)?)? + (&warp * w3)?)?;
+        let s = |t: &Tensor| t.to_scalar::<f32>();
+        Ok(Losses {
+            nocs_ce: s(&ce)?,
+            refined_ce: s(&rce)?,
+            mesh_mse: s(&mesh)?,
+            warp_mse: s(&warp)?,
+            total,
+        })
+    }
+}
+
+impl PoseTracker for GarmentTracking {
+    fn name(&self) -> &str {
+        MODEL_NAME
+    }
+
+    fn step(&mut self, obs: &Observation) -> Result<Prediction> {
+        let (n, m) = (self.cfg.num_points, self.cfg.num_mesh_queries);
+        if obs.points.len() != n || obs.prev_points.len() != n || obs.mesh_nocs.len() != m {
+            return Err(Error::invalid(format!(
+                "garmenttracking expects {n} points and {m} mesh queries per frame (track with --points {n} --queries {m}), got {} / {} / {}",
+                obs.points.len(),
+                obs.prev_points.len(),
+                obs.mesh_nocs.len()
+            )));
+        }
+        let x = Batch {
+            batch_size: 1,
+            pos1: obs.prev_points.to_vec(),
+            rgb1: obs.prev_rgb.to_vec(),
+            nocs1: obs.prev_nocs.to_vec(),
+            pos2: obs.points.to_vec(),
+            rgb2: obs.rgb.to_vec(),
+            mesh_nocs: obs.mesh_nocs.to_vec(),
+            ..Default::default()
+        };
+        let out = self.forward(&x, false)?;
+        let nocs = to_rows(&decode_bins(&out.refined_logits)?)?;
+        let refined = to_rows(&out.refined_mesh_nocs)?;
+        // Queries: the refined mesh NOCS on the steps that refine, else the carried ones (as the released code).
+        let queries = if obs.refine_mesh {
+            refined.clone()
+        } else {
+            obs.mesh_nocs.to_vec()
+        };
+        let mesh_points =
+            to_rows(&self.warp(&out.features, &nocs, obs.points, &queries, false)?)?;
+        Ok(Prediction {
+            nocs,
+            mesh_points,
+            refined_mesh_nocs: obs.refine_mesh.then_some(refined),
+        })
+    }
+}

@@ -12,5 +12,6 @@ pub mod metrics;
 pub mod models;
 pub mod nn;
 pub mod track;
+pub mod train;
 
 pub use error::{Error, Result};

@@ -24,6 +24,7 @@ use crate::nn::point::{MlpOrder, PointNet, SharedMlp};
 use crate::nn::resunet::{ResUNetConfig, SparseResUNet};
 use crate::nn::sparse::{VoxelReduce, Voxelization};
 use crate::track::{Observation, PoseTracker, Prediction};
+use crate::train::{PairBatch, PairSizes, Trainable};
 use crate::{Error, Result};
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::VarBuilder;
@@ -205,65 +206,47 @@ fn to_rows(t: &Tensor) -> Result<Vec<[f32; 3]>> {
 // Inputs
 // ---------------------------------------------------------------------------------------------------------------
 
-/// A batch of `B` frame pairs (k, k+1), each with exactly `num_points` points and `num_mesh_queries` queries;
-/// rows are flattened batch-major.
-#[derive(Debug, Clone, Default)]
-pub struct Batch {
-    pub batch_size: usize,
-    pub pos1: Vec<[f32; 3]>,
-    pub rgb1: Vec<[f32; 3]>,
-    /// Frame k's NOCS (augmented GT in training, the previous prediction in tracking).
-    pub nocs1: Vec<[f32; 3]>,
-    pub pos2: Vec<[f32; 3]>,
-    pub rgb2: Vec<[f32; 3]>,
-    /// The mesh NOCS queries fed to the refiner (scale-perturbed GT in training).
-    pub mesh_nocs: Vec<[f32; 3]>,
-    /// Targets (training only): frame k+1's GT point NOCS, the GT mesh NOCS, their task-space positions.
-    pub gt_nocs2: Vec<[f32; 3]>,
-    pub gt_mesh_nocs: Vec<[f32; 3]>,
-    pub gt_mesh_points: Vec<[f32; 3]>,
-}
+/// A batch of frame pairs (shared by the fusion-stage models; see [`crate::train::PairBatch`]).
+pub type Batch = PairBatch;
 
-impl Batch {
-    fn check(&self, cfg: &Config, targets: bool) -> Result<()> {
-        let (b, n, m) = (self.batch_size, cfg.num_points, cfg.num_mesh_queries);
-        let mut parts = vec![
-            ("pos1", self.pos1.len(), b * n),
-            ("rgb1", self.rgb1.len(), b * n),
-            ("nocs1", self.nocs1.len(), b * n),
-            ("pos2", self.pos2.len(), b * n),
-            ("rgb2", self.rgb2.len(), b * n),
-            ("mesh_nocs", self.mesh_nocs.len(), b * m),
-        ];
-        if targets {
-            parts.push(("gt_nocs2", self.gt_nocs2.len(), b * n));
-            parts.push(("gt_mesh_nocs", self.gt_mesh_nocs.len(), b * m));
-            parts.push(("gt_mesh_points", self.gt_mesh_points.len(), b * m));
-        }
-        if b == 0 {
-            return Err(Error::invalid("empty batch"));
-        }
-        for (name, got, want) in parts {
-            if got != want {
-                return Err(Error::invalid(format!(
-                    "batch {name}: {got} rows, expected {want} ({b} × config)"
-                )));
-            }
-        }
-        for (name, v) in [
-            ("pos1", &self.pos1),
-            ("pos2", &self.pos2),
-            ("nocs1", &self.nocs1),
-            ("mesh_nocs", &self.mesh_nocs),
-        ] {
-            if let Some(i) = v.iter().position(|p| !p.iter().all(|x| x.is_finite())) {
-                return Err(Error::invalid(format!(
-                    "batch {name}: row {i} is not finite"
-                )));
-            }
-        }
-        Ok(())
+fn check_batch(x: &Batch, cfg: &Config, targets: bool) -> Result<()> {
+    let (b, n, m) = (x.batch_size, cfg.num_points, cfg.num_mesh_queries);
+    let mut parts = vec![
+        ("pos1", x.pos1.len(), b * n),
+        ("rgb1", x.rgb1.len(), b * n),
+        ("nocs1", x.nocs1.len(), b * n),
+        ("pos2", x.pos2.len(), b * n),
+        ("rgb2", x.rgb2.len(), b * n),
+        ("mesh_nocs", x.mesh_nocs.len(), b * m),
+    ];
+    if targets {
+        parts.push(("gt_nocs2", x.gt_nocs2.len(), b * n));
+        parts.push(("gt_mesh_nocs", x.gt_mesh_nocs.len(), b * m));
+        parts.push(("gt_mesh_points", x.gt_mesh_points.len(), b * m));
     }
+    if b == 0 {
+        return Err(Error::invalid("empty batch"));
+    }
+    for (name, got, want) in parts {
+        if got != want {
+            return Err(Error::invalid(format!(
+                "batch {name}: {got} rows, expected {want} ({b} × config)"
+            )));
+        }
+    }
+    for (name, v) in [
+        ("pos1", &x.pos1),
+        ("pos2", &x.pos2),
+        ("nocs1", &x.nocs1),
+        ("mesh_nocs", &x.mesh_nocs),
+    ] {
+        if let Some(i) = v.iter().position(|p| !p.iter().all(|x| x.is_finite())) {
+            return Err(Error::invalid(format!(
+                "batch {name}: row {i} is not finite"
+            )));
+        }
+    }
+    Ok(())
 }
 
 /// The named loss terms of one training step (weighted sum in `total`).
@@ -616,7 +599,7 @@ impl GarmentTracking {
 
     /// Stages 1 and 2.
     pub fn forward(&self, x: &Batch, train: bool) -> Result<Output> {
-        x.check(&self.cfg, false)?;
+        check_batch(x, &self.cfg, false)?;
         let (logits, features) = self.predictor.forward(&self.cfg, x, &self.device, train)?;
         let (refined_logits, refined_mesh_nocs) =
             self.refiner
@@ -653,7 +636,7 @@ impl GarmentTracking {
 
     /// The training loss, stage 3 teacher-forced with GT point and mesh NOCS.
     pub fn forward_train(&self, x: &Batch) -> Result<Losses> {
-        x.check(&self.cfg, true)?;
+        check_batch(x, &self.cfg, true)?;
         let out = self.forward(x, true)?;
         let b = x.batch_size;
         let ce = bin_cross_entropy(&out.logits, &x.gt_nocs2)?;
@@ -718,5 +701,29 @@ impl PoseTracker for GarmentTracking {
             mesh_points,
             refined_mesh_nocs: obs.refine_mesh.then_some(refined),
         })
+    }
+}
+
+impl Trainable for GarmentTracking {
+    fn pair_sizes(&self) -> PairSizes {
+        PairSizes {
+            num_presample: 8000,
+            num_points: self.cfg.num_points,
+            num_mesh_queries: self.cfg.num_mesh_queries,
+            voxel_size: self.cfg.voxel_size,
+        }
+    }
+
+    fn loss(&self, batch: &PairBatch) -> Result<(Tensor, Vec<(&'static str, f32)>)> {
+        let l = self.forward_train(batch)?;
+        Ok((
+            l.total,
+            vec![
+                ("ce", l.nocs_ce),
+                ("ce_ref", l.refined_ce),
+                ("mesh", l.mesh_mse),
+                ("warp", l.warp_mse),
+            ],
+        ))
     }
 }

@@ -1,0 +1,328 @@
+//! Training on frame pairs (k, k+1) from any VR-Folding-layout roots, real or generated.
+//!
+//! - Pairs: consecutive samples of one video, both inside grip intervals ([`Dataset::frame_pairs`]), from the
+//!   train split of every root; validation uses the val split (or, for roots too small to have one, a seeded
+//!   tenth of the train pairs, said in the report).
+//! - Per pair, GarmentTracking's pipeline and augmentation (`tracking_dataset.py`): both frames through
+//!   [`sample_frame`]; `M` area-weighted surface samples with one seed for both frames, so the targets are exact
+//!   correspondences; a rotation about world Y by U(−180°, 180°) shared by both frames and the targets; frame k's
+//!   NOCS perturbed `(y − 0.5)⊙s + 0.5 + o` with `s ~ U(0.8, 1.2)³`, `o ~ U(0, 0.1)³`; the mesh queries
+//!   perturbed `(q − 0.5)⊙s' + 0.5` with `s' ~ U(0.8, 1.2)³` while their target stays `q`.
+//! - AdamW with linear warm-up and cosine decay to a tenth of the peak rate, a step budget and an optional
+//!   wall-clock budget, periodic validation.
+
+use crate::data::sample::{rotate_y, NocsNoise, SurfaceSamples};
+use crate::data::{Dataset, Split};
+use crate::track::sample_frame;
+use crate::{Error, Result};
+use candle_core::Tensor;
+use candle_nn::{Optimizer, VarMap};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::time::Instant;
+
+/// A batch of `B` frame pairs, rows flattened batch-major: what the fusion-stage models train on.
+#[derive(Debug, Clone, Default)]
+pub struct PairBatch {
+    pub batch_size: usize,
+    pub pos1: Vec<[f32; 3]>,
+    pub rgb1: Vec<[f32; 3]>,
+    /// Frame k's NOCS (augmented GT in training, the previous prediction in tracking).
+    pub nocs1: Vec<[f32; 3]>,
+    pub pos2: Vec<[f32; 3]>,
+    pub rgb2: Vec<[f32; 3]>,
+    /// The mesh NOCS queries (scale-perturbed GT in training).
+    pub mesh_nocs: Vec<[f32; 3]>,
+    /// Targets: frame k+1's GT point NOCS, the GT mesh NOCS of the queries, their task-space positions.
+    pub gt_nocs2: Vec<[f32; 3]>,
+    pub gt_mesh_nocs: Vec<[f32; 3]>,
+    pub gt_mesh_points: Vec<[f32; 3]>,
+}
+
+impl PairBatch {
+    fn extend(&mut self, o: PairBatch) {
+        self.batch_size += o.batch_size;
+        self.pos1.extend(o.pos1);
+        self.rgb1.extend(o.rgb1);
+        self.nocs1.extend(o.nocs1);
+        self.pos2.extend(o.pos2);
+        self.rgb2.extend(o.rgb2);
+        self.mesh_nocs.extend(o.mesh_nocs);
+        self.gt_nocs2.extend(o.gt_nocs2);
+        self.gt_mesh_nocs.extend(o.gt_mesh_nocs);
+        self.gt_mesh_points.extend(o.gt_mesh_points);
+    }
+}
+
+/// The per-frame sizes a model trains at.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PairSizes {
+    pub num_presample: usize,
+    pub num_points: usize,
+    pub num_mesh_queries: usize,
+    pub voxel_size: f32,
+}
+
+/// One pair `(k, k+1)` of `ds` as a batch of one; `augment` switches the rotation and NOCS perturbations.
+pub fn pair_batch(
+    ds: &Dataset,
+    k: usize,
+    sizes: PairSizes,
+    seed: u64,
+    augment: bool,
+) -> Result<PairBatch> {
+    let (f1, f2) = (ds.read_frame(k)?, ds.read_frame(k + 1)?);
+    let s1 = sample_frame(
+        &f1,
+        sizes.num_presample,
+        sizes.voxel_size,
+        sizes.num_points,
+        seed,
+    )?;
+    let s2 = sample_frame(
+        &f2,
+        sizes.num_presample,
+        sizes.voxel_size,
+        sizes.num_points,
+        seed ^ 0x9e37_79b9,
+    )?;
+    if f2.mesh.nocs_verts.len() != f1.mesh.nocs_verts.len() {
+        return Err(Error::invalid(format!(
+            "{} and {}: mesh topology changes within a video",
+            f1.key, f2.key
+        )));
+    }
+    let q = SurfaceSamples::new(
+        &f2.mesh.nocs_verts,
+        &f2.mesh.faces,
+        sizes.num_mesh_queries,
+        seed.wrapping_add(7),
+    )?;
+    let gt_mesh_nocs = q.eval(&f2.mesh.nocs_verts);
+    let mut gt_mesh_points = q.eval(&f2.mesh.verts);
+    let (mut pos1, mut pos2) = (s1.points, s2.points);
+    let (mut nocs1, mut mesh_nocs) = (s1.gt_nocs, gt_mesh_nocs.clone());
+    if augment {
+        let mut r = ChaCha8Rng::seed_from_u64(seed.wrapping_add(11));
+        let angle = r.random_range(-std::f32::consts::PI..std::f32::consts::PI);
+        pos1 = rotate_y(&pos1, angle);
+        pos2 = rotate_y(&pos2, angle);
+        gt_mesh_points = rotate_y(&gt_mesh_points, angle);
+        let noise = NocsNoise {
+            pc_scale: (0.8, 1.2),
+            pc_offset_max: 0.1,
+            pc_sigma: 0.0,
+            mesh_scale: (0.8, 1.2),
+        };
+        nocs1 = noise.apply_points(&nocs1, seed.wrapping_add(13));
+        mesh_nocs = noise.apply_mesh(&mesh_nocs, seed.wrapping_add(17));
+    }
+    Ok(PairBatch {
+        batch_size: 1,
+        pos1,
+        rgb1: s1.rgb,
+        nocs1,
+        pos2,
+        rgb2: s2.rgb,
+        mesh_nocs,
+        gt_nocs2: s2.gt_nocs,
+        gt_mesh_nocs,
+        gt_mesh_points,
+    })
+}
+
+/// A model the trainer can train.
+pub trait Trainable {
+    /// The sizes of a training pair.
+    fn pair_sizes(&self) -> PairSizes;
+    /// The weighted total loss and its named terms.
+    fn loss(&self, batch: &PairBatch) -> Result<(Tensor, Vec<(&'static str, f32)>)>;
+}
+
+/// Options of [`train`].
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TrainOptions {
+    pub steps: usize,
+    /// Stop after this many minutes of wall time, whatever `steps` says.
+    pub minutes: Option<f64>,
+    pub batch_size: usize,
+    pub lr: f64,
+    pub weight_decay: f64,
+    pub warmup_steps: usize,
+    /// Validate every this many steps (and at the end).
+    pub val_every: usize,
+    /// Pairs per validation.
+    pub val_pairs: usize,
+    pub augment: bool,
+    pub seed: u64,
+}
+
+impl Default for TrainOptions {
+    fn default() -> Self {
+        TrainOptions {
+            steps: 2000,
+            minutes: None,
+            batch_size: 4,
+            lr: 1e-3,
+            weight_decay: 1e-4,
+            warmup_steps: 100,
+            val_every: 200,
+            val_pairs: 16,
+            augment: true,
+            seed: 0,
+        }
+    }
+}
+
+/// Learning rate at `step`: linear warm-up, then cosine from `lr` down to `lr / 10` at `total`.
+pub fn learning_rate(step: usize, total: usize, lr: f64, warmup: usize) -> f64 {
+    if step < warmup {
+        return lr * (step + 1) as f64 / warmup as f64;
+    }
+    let t = (step - warmup) as f64 / (total.saturating_sub(warmup)).max(1) as f64;
+    let floor = lr / 10.0;
+    floor + (lr - floor) * 0.5 * (1.0 + (std::f64::consts::PI * t.min(1.0)).cos())
+}
+
+/// What the trainer reports after each step.
+#[derive(Debug, Clone)]
+pub struct Progress {
+    pub step: usize,
+    pub steps: usize,
+    pub loss: f32,
+    pub terms: Vec<(&'static str, f32)>,
+    pub lr: f64,
+    pub val_loss: Option<f32>,
+    pub elapsed_s: f64,
+}
+
+/// The outcome of a run, for the model card.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct TrainReport {
+    pub steps: usize,
+    pub wall_seconds: f64,
+    pub train_pairs: usize,
+    pub val_pairs: usize,
+    /// Whether validation pairs came from the val split (false: held out of train, the roots had no val split).
+    pub val_from_split: bool,
+    pub final_train_loss: f32,
+    /// `(step, mean validation loss)`.
+    pub val_history: Vec<(usize, f32)>,
+    pub options: TrainOptions,
+}
+
+/// Trains `model` (whose variables live in `varmap`) on the frame pairs of `roots`.
+pub fn train(
+    model: &impl Trainable,
+    varmap: &VarMap,
+    roots: &[Dataset],
+    opts: &TrainOptions,
+    mut progress: impl FnMut(&Progress),
+) -> Result<TrainReport> {
+    let mut train_pairs = Vec::new();
+    let mut val_pairs = Vec::new();
+    for (r, ds) in roots.iter().enumerate() {
+        train_pairs.extend(
+            ds.frame_pairs(Split::Train)?
+                .into_iter()
+                .map(|(k, _)| (r, k)),
+        );
+        val_pairs.extend(ds.frame_pairs(Split::Val)?.into_iter().map(|(k, _)| (r, k)));
+    }
+    let val_from_split = !val_pairs.is_empty();
+    if !val_from_split {
+        // Hold out every tenth train pair, seeded, so validation still measures unseen frames.
+        let mut r = ChaCha8Rng::seed_from_u64(opts.seed ^ 0x5eed);
+        let (mut t, mut v) = (Vec::new(), Vec::new());
+        for p in train_pairs {
+            if r.random_range(0..10) == 0 {
+                v.push(p)
+            } else {
+                t.push(p)
+            }
+        }
+        train_pairs = t;
+        val_pairs = v;
+    }
+    if train_pairs.is_empty() {
+        return Err(Error::invalid(
+            "no training pairs: the roots have no consecutive frames inside grip intervals",
+        ));
+    }
+    let sizes = model.pair_sizes();
+    let params = candle_nn::ParamsAdamW {
+        lr: opts.lr,
+        weight_decay: opts.weight_decay,
+        ..Default::default()
+    };
+    let mut opt = candle_nn::AdamW::new(varmap.all_vars(), params)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
+    let start = Instant::now();
+    let mut val_history = Vec::new();
+    let mut last_loss = f32::NAN;
+    let mut step = 0;
+    let validate = |step: usize| -> Result<f32> {
+        let mut sum = 0.0;
+        let n = val_pairs.len().min(opts.val_pairs.max(1));
+        for (i, &(r, k)) in val_pairs.iter().take(n).enumerate() {
+            let b = pair_batch(&roots[r], k, sizes, opts.seed.wrapping_add(i as u64), true)?;
+            sum += model.loss(&b)?.0.to_scalar::<f32>()?;
+        }
+        let _ = step;
+        Ok(sum / n as f32)
+    };
+    while step < opts.steps {
+        if opts
+            .minutes
+            .is_some_and(|m| start.elapsed().as_secs_f64() > m * 60.0)
+        {
+            break;
+        }
+        let mut batch = PairBatch::default();
+        for _ in 0..opts.batch_size.max(1) {
+            let (r, k) = train_pairs[rng.random_range(0..train_pairs.len())];
+            batch.extend(pair_batch(&roots[r], k, sizes, rng.random(), opts.augment)?);
+        }
+        let lr = learning_rate(step, opts.steps, opts.lr, opts.warmup_steps);
+        opt.set_learning_rate(lr);
+        let (loss, terms) = model.loss(&batch)?;
+        last_loss = loss.to_scalar::<f32>()?;
+        if !last_loss.is_finite() {
+            return Err(Error::invalid(format!(
+                "training diverged at step {step}: loss {last_loss}"
+            )));
+        }
+        opt.backward_step(&loss)?;
+        step += 1;
+        let val_loss =
+            if !val_pairs.is_empty() && (step % opts.val_every.max(1) == 0 || step == opts.steps) {
+                let v = validate(step)?;
+                val_history.push((step, v));
+                Some(v)
+            } else {
+                None
+            };
+        progress(&Progress {
+            step,
+            steps: opts.steps,
+            loss: last_loss,
+            terms,
+            lr,
+            val_loss,
+            elapsed_s: start.elapsed().as_secs_f64(),
+        });
+    }
+    if val_history.last().is_none_or(|&(s, _)| s != step) && !val_pairs.is_empty() {
+        val_history.push((step, validate(step)?));
+    }
+    Ok(TrainReport {
+        steps: step,
+        wall_seconds: start.elapsed().as_secs_f64(),
+        train_pairs: train_pairs.len(),
+        val_pairs: val_pairs.len(),
+        val_from_split,
+        final_train_loss: last_loss,
+        val_history,
+        options: opts.clone(),
+    })
+}

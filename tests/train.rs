@@ -8,11 +8,19 @@ use gaptdar::train::*;
 use std::path::PathBuf;
 
 fn fixture() -> Dataset {
-    Dataset::open(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/fixtures/vrfolding/vr_folding_mini.zarr/Tshirt"))
-        .unwrap()
+    Dataset::open(
+        PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("../shared/fixtures/vrfolding/vr_folding_mini.zarr/Tshirt"),
+    )
+    .unwrap()
 }
 
-const SIZES: PairSizes = PairSizes { num_presample: 8000, num_points: 128, num_mesh_queries: 100, voxel_size: 0.005 };
+const SIZES: PairSizes = PairSizes {
+    num_presample: 8000,
+    num_points: 128,
+    num_mesh_queries: 100,
+    voxel_size: 0.005,
+};
 
 #[test]
 fn pair_batches_are_exact_correspondences_and_augment_consistently() {
@@ -20,17 +28,32 @@ fn pair_batches_are_exact_correspondences_and_augment_consistently() {
     let plain = pair_batch(&ds, 1, SIZES, 5, false).unwrap();
     assert_eq!(plain.pos1.len(), 128);
     assert_eq!(plain.gt_mesh_points.len(), 100);
-    assert_eq!(plain.mesh_nocs, plain.gt_mesh_nocs, "no perturbation without augmentation");
+    assert_eq!(
+        plain.mesh_nocs, plain.gt_mesh_nocs,
+        "no perturbation without augmentation"
+    );
     let aug = pair_batch(&ds, 1, SIZES, 5, true).unwrap();
     // The same points and targets, rotated about Y by one angle: heights and radii are kept.
-    for (a, b) in plain.pos2.iter().zip(&aug.pos2).chain(plain.gt_mesh_points.iter().zip(&aug.gt_mesh_points)) {
+    for (a, b) in plain
+        .pos2
+        .iter()
+        .zip(&aug.pos2)
+        .chain(plain.gt_mesh_points.iter().zip(&aug.gt_mesh_points))
+    {
         assert!((a[1] - b[1]).abs() < 1e-6);
-        assert!(((a[0] * a[0] + a[2] * a[2]).sqrt() - (b[0] * b[0] + b[2] * b[2]).sqrt()).abs() < 1e-5);
+        assert!(
+            ((a[0] * a[0] + a[2] * a[2]).sqrt() - (b[0] * b[0] + b[2] * b[2]).sqrt()).abs() < 1e-5
+        );
     }
     let angle = |p: [f32; 3]| p[2].atan2(p[0]);
     let d0 = angle(aug.pos1[0]) - angle(plain.pos1[0]);
     let d1 = angle(aug.gt_mesh_points[0]) - angle(plain.gt_mesh_points[0]);
-    assert!(((d0 - d1 + 3.0 * std::f32::consts::PI) % (2.0 * std::f32::consts::PI) - std::f32::consts::PI).abs() < 1e-4);
+    assert!(
+        ((d0 - d1 + 3.0 * std::f32::consts::PI) % (2.0 * std::f32::consts::PI)
+            - std::f32::consts::PI)
+            .abs()
+            < 1e-4
+    );
     // NOCS targets untouched; inputs perturbed.
     assert_eq!(aug.gt_nocs2, plain.gt_nocs2);
     assert_eq!(aug.gt_mesh_nocs, plain.gt_mesh_nocs);
@@ -55,8 +78,18 @@ fn trains_and_reports() {
     cfg.num_points = SIZES.num_points;
     cfg.num_mesh_queries = SIZES.num_mesh_queries;
     let vm = VarMap::new();
-    let model = GarmentTracking::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
-    let opts = TrainOptions { steps: 30, batch_size: 2, lr: 3e-3, warmup_steps: 3, val_every: 10, val_pairs: 2, augment: false, ..TrainOptions::default() };
+    let model =
+        GarmentTracking::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    let opts = TrainOptions {
+        steps: 30,
+        batch_size: 2,
+        lr: 3e-3,
+        warmup_steps: 3,
+        val_every: 10,
+        val_pairs: 2,
+        augment: false,
+        ..TrainOptions::default()
+    };
     let mut losses = Vec::new();
     let report = train(&model, &vm, &[ds], &opts, |p| losses.push(p.loss)).unwrap();
     assert_eq!(report.steps, 30);
@@ -68,6 +101,17 @@ fn trains_and_reports() {
     let late: f32 = losses[25..].iter().sum::<f32>() / 5.0;
     assert!(late < early * 0.75, "{early} -> {late}");
     // A wall-clock budget stops early.
-    let r = train(&model, &vm, &[fixture()], &TrainOptions { steps: 1000, minutes: Some(0.0), ..opts }, |_| {}).unwrap();
+    let r = train(
+        &model,
+        &vm,
+        &[fixture()],
+        &TrainOptions {
+            steps: 1000,
+            minutes: Some(0.0),
+            ..opts
+        },
+        |_| {},
+    )
+    .unwrap();
     assert_eq!(r.steps, 0);
 }

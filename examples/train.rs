@@ -1,0 +1,201 @@
+//! Trains a model on VR-Folding-layout roots (real or generated) and writes a checkpoint folder with its model
+//! card, whose metrics are measured on the roots' test split by this run.
+//!
+//! ```text
+//! cargo run --release --example generate -- --category shirt --task folding --videos 10 --frames 40 --seed 0 --out data/shirt-folding.zarr
+//! cargo run --release --example train -- --model garmenttracking --preset tiny \
+//!     --data data/shirt-folding.zarr/Tshirt --minutes 30 --out checkpoints/garmenttracking-shirt
+//! ```
+
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device};
+use candle_nn::{VarBuilder, VarMap};
+use clap::Parser;
+use gaptdar::data::{Dataset, Split};
+use gaptdar::models::garmenttracking::{Config, GarmentTracking};
+use gaptdar::track::{track_video, GtCorrespondence, TrackOptions};
+use gaptdar::train::{model_card, train, CardInfo, TrainOptions};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::PathBuf;
+
+#[derive(Parser)]
+#[command(
+    about = "Train a gaptdar model and write a checkpoint folder (config.json, model.safetensors, README.md)"
+)]
+struct Args {
+    /// Model to train.
+    #[arg(long, default_value = "garmenttracking")]
+    model: String,
+    /// Config preset: tiny or paper.
+    #[arg(long, default_value = "tiny")]
+    preset: String,
+    /// Category roots to train on (repeat for several, e.g. folding and flattening).
+    #[arg(long, required = true)]
+    data: Vec<PathBuf>,
+    #[arg(long, default_value_t = 3000)]
+    steps: usize,
+    /// Wall-clock budget in minutes (training stops at whichever budget ends first).
+    #[arg(long)]
+    minutes: Option<f64>,
+    #[arg(long, default_value_t = 4)]
+    batch_size: usize,
+    #[arg(long, default_value_t = 1e-3)]
+    lr: f64,
+    #[arg(long, default_value_t = 1e-4)]
+    weight_decay: f64,
+    #[arg(long, default_value_t = 100)]
+    warmup: usize,
+    #[arg(long, default_value_t = 250)]
+    val_every: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Start from this checkpoint's weights (the optimiser state starts fresh).
+    #[arg(long)]
+    resume: Option<String>,
+    /// Output checkpoint folder.
+    #[arg(long)]
+    out: PathBuf,
+    /// Test videos to measure the model card's metrics on (0 = skip).
+    #[arg(long, default_value_t = 8)]
+    eval_videos: usize,
+}
+
+fn main() -> Result<()> {
+    let args = Args::parse();
+    if args.model != "garmenttracking" {
+        bail!(
+            "unknown or not yet trainable model {:?} (available: garmenttracking)",
+            args.model
+        );
+    }
+    let cfg = match args.preset.as_str() {
+        "tiny" => Config::tiny(),
+        "paper" => Config::paper(),
+        p => bail!("unknown preset {p:?} (tiny or paper)"),
+    };
+    let roots: Vec<Dataset> = args
+        .data
+        .iter()
+        .map(|p| Dataset::open(p).with_context(|| format!("opening {}", p.display())))
+        .collect::<Result<_>>()?;
+    let category = roots[0]
+        .category()
+        .context("the first root names no known category")?;
+    if let Some(r) = roots.iter().find(|r| r.category() != Some(category)) {
+        bail!(
+            "{} is not a {category} root; train one category at a time",
+            r.root().display()
+        );
+    }
+    let device = Device::Cpu;
+    let varmap = VarMap::new();
+    let model = GarmentTracking::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &device))?;
+    if let Some(r) = &args.resume {
+        let ck = gaptdar::hub::resolve(r)?;
+        let stored: Config = ck.config("garmenttracking")?;
+        if stored != cfg {
+            bail!(
+                "--resume {r}: its config differs from preset {}",
+                args.preset
+            );
+        }
+        ck.load_weights(&varmap)?;
+        eprintln!("resumed from {}", ck.dir.display());
+    }
+    let parameters: usize = varmap.all_vars().iter().map(|v| v.elem_count()).sum();
+    let opts = TrainOptions {
+        steps: args.steps,
+        minutes: args.minutes,
+        batch_size: args.batch_size,
+        lr: args.lr,
+        weight_decay: args.weight_decay,
+        warmup_steps: args.warmup,
+        val_every: args.val_every,
+        val_pairs: 16,
+        augment: true,
+        seed: args.seed,
+    };
+    let bar = ProgressBar::new(args.steps as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} {msg}")?
+            .progress_chars("=> "),
+    );
+    let mut last_val = f32::NAN;
+    let report = train(&model, &varmap, &roots, &opts, |p| {
+        if let Some(v) = p.val_loss {
+            last_val = v;
+        }
+        bar.set_position(p.step as u64);
+        bar.set_message(format!(
+            "loss {:.4} val {:.4} lr {:.1e}",
+            p.loss, last_val, p.lr
+        ));
+    })?;
+    bar.finish();
+
+    // Metrics on the test split (the val split, or all videos, when the roots are too small to have one).
+    let mut tracker = model.clone();
+    let topts = TrackOptions {
+        num_points: cfg.num_points,
+        num_mesh_queries: cfg.num_mesh_queries,
+        voxel_size: cfg.voxel_size,
+        gt: GtCorrespondence::NearestNocs,
+        ..TrackOptions::default()
+    };
+    let mut records = Vec::new();
+    let mut split_used = "test";
+    let mut videos_used = 0;
+    if args.eval_videos > 0 {
+        for ds in &roots {
+            let mut vids = ds.split_videos(Split::Test);
+            if vids.is_empty() {
+                split_used = "val";
+                vids = ds.split_videos(Split::Val);
+            }
+            for v in vids.into_iter().take(args.eval_videos) {
+                match track_video(ds, v, &mut tracker, &topts) {
+                    Ok(run) => {
+                        records.extend(run.records);
+                        videos_used += 1;
+                    }
+                    Err(e) => eprintln!("skipping video {}: {e}", v.video_id),
+                }
+            }
+        }
+    }
+    let summary = (!records.is_empty()).then(|| gaptdar::metrics::Report::new(records).summary);
+    let data: Vec<String> = roots
+        .iter()
+        .map(|r| {
+            let attrs = serde_json::Value::Object(r.root_attrs());
+            format!(
+                "`{}`: {} videos, {} frames, {} instances; provenance {}",
+                r.root().display(),
+                r.videos().len(),
+                r.len(),
+                r.instances().len(),
+                attrs
+            )
+        })
+        .collect();
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let card = model_card(&CardInfo {
+        model: "garmenttracking",
+        preset: &args.preset,
+        category,
+        data,
+        command: &format!("cargo run --release --example train -- {}", command.split_once(' ').map_or("", |c| c.1)),
+        report: &report,
+        parameters,
+        hardware: format!("CPU, {} threads", rayon::current_num_threads()),
+        metrics: summary.as_ref(),
+        metrics_protocol: format!(
+            "Tracked {videos_used} {split_used}-split video(s) from GT first-frame NOCS (noise 0), GarmentTracking's protocol (nearest GT NOCS sample), {} points, {} queries.",
+            cfg.num_points, cfg.num_mesh_queries
+        ),
+    });
+    let ck = gaptdar::hub::save(&args.out, &cfg, &varmap, &card)?;
+    println!("{}", card);
+    println!("wrote {}", ck.dir.display());
+    Ok(())
+}

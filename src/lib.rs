@@ -9,7 +9,9 @@ pub mod error;
 pub mod geom;
 pub mod hub;
 pub mod metrics;
+pub mod models;
 pub mod nn;
 pub mod track;
+pub mod train;
 
 pub use error::{Error, Result};

@@ -9,3 +9,5 @@ pub mod error;
 pub mod metrics;
 
 pub use error::{Error, Result};
+pub mod geom;
+pub mod synth;

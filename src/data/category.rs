@@ -5,7 +5,9 @@ use std::fmt;
 use std::str::FromStr;
 
 /// A garment category of VR-Folding (the paper's names; the dataset folders use CLOTH3D's names).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum Category {
     /// T-shirts with short or long sleeves (`Tshirt` in the dataset).
@@ -20,7 +22,12 @@ pub enum Category {
 
 impl Category {
     /// All four categories, in the paper's order.
-    pub const ALL: [Category; 4] = [Category::Shirt, Category::Pants, Category::Top, Category::Skirt];
+    pub const ALL: [Category; 4] = [
+        Category::Shirt,
+        Category::Pants,
+        Category::Top,
+        Category::Skirt,
+    ];
 
     /// The folder / sample-key name used by VR-Folding (`Tshirt`, `Trousers`, `Top`, `Skirt`).
     pub fn dataset_name(self) -> &'static str {
@@ -86,7 +93,9 @@ impl FromStr for Task {
         match s.to_ascii_lowercase().as_str() {
             "folding" | "fold" => Ok(Task::Folding),
             "flattening" | "flatten" => Ok(Task::Flattening),
-            _ => Err(Error::invalid(format!("unknown task {s:?} (expected folding or flattening)"))),
+            _ => Err(Error::invalid(format!(
+                "unknown task {s:?} (expected folding or flattening)"
+            ))),
         }
     }
 }

@@ -9,4 +9,3 @@ pub mod vrfolding;
 pub mod zarr;
 
 pub use category::{Category, Task};
-

@@ -1,0 +1,425 @@
+//! A VR-Folding-like synthetic data generator: procedural garments ([`garment`]), XPBD cloth ([`cloth`]),
+//! folding and flattening scripts ([`script`]), four depth cameras and a rasteriser ([`render`]) producing fused
+//! partial point clouds with per-point NOCS, and PNG previews ([`preview`]).
+//!
+//! [`generate_video`] makes one video in memory; every random choice comes from a ChaCha8 stream seeded by
+//! `(seed, video index)`, so videos can be generated in parallel in any order with identical results.
+//!
+//! Conventions: metres, Y up, the table plane at `y = 0`; NOCS in [0,1]³ with x left→right, y hem→collar,
+//! z back→front, through one constant box per category ([`garment::canonical_box`]).
+
+pub mod cloth;
+pub mod garment;
+pub mod preview;
+pub mod render;
+pub mod script;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+
+use crate::data::{Category, Task};
+use crate::geom;
+use crate::{Error, Result};
+use cloth::{Cloth, ClothParams};
+use garment::{Garment, MeshOptions};
+use render::{Camera, Intrinsics};
+use script::{Session, SimFrame};
+
+/// Camera rig and point-cloud options.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CameraConfig {
+    /// Image width (px).
+    pub width: usize,
+    /// Image height (px).
+    pub height: usize,
+    /// Horizontal field of view (degrees), used when `intrinsics` is `None`.
+    pub hfov_deg: f32,
+    /// Explicit intrinsics `(fx, fy, cx, cy)` overriding `hfov_deg`.
+    pub intrinsics: Option<[f32; 4]>,
+    /// Distance range from the garment centre (m).
+    pub distance: [f32; 2],
+    /// Pitch range below the horizontal (degrees).
+    pub pitch_deg: [f32; 2],
+    /// Points kept per view (sampled with replacement when a view sees fewer pixels).
+    pub points_per_view: usize,
+    /// Standard deviation of Gaussian depth noise along the viewing ray (m); 0 = noise-free, as VR-Folding.
+    pub depth_noise: f32,
+    /// Whether table pixels around the garment become `cls = 1` points.
+    pub table_points: bool,
+}
+
+impl Default for CameraConfig {
+    fn default() -> Self {
+        Self {
+            width: 320,
+            height: 240,
+            hfov_deg: 60.0,
+            intrinsics: None,
+            distance: [1.4, 1.6],
+            pitch_deg: [40.0, 70.0],
+            points_per_view: 7500,
+            depth_noise: 0.0,
+            table_points: true,
+        }
+    }
+}
+
+impl CameraConfig {
+    fn intr(&self) -> Intrinsics {
+        match self.intrinsics {
+            Some([fx, fy, cx, cy]) => Intrinsics {
+                width: self.width,
+                height: self.height,
+                fx,
+                fy,
+                cx,
+                cy,
+            },
+            None => Intrinsics::from_hfov(self.width, self.height, self.hfov_deg),
+        }
+    }
+}
+
+/// Everything that defines a generated data set.
+#[derive(Debug, Clone)]
+pub struct GenConfig {
+    /// Garment category.
+    pub category: Category,
+    /// Folding or flattening.
+    pub task: Task,
+    /// Output frames per video.
+    pub frames: usize,
+    /// Output frames per second (VR-Folding's samples are ≈5 fps apart).
+    pub fps: f32,
+    /// Master seed.
+    pub seed: u64,
+    /// Template meshing options.
+    pub mesh: MeshOptions,
+    /// Cloth solver parameters (bending compliance is additionally randomised per video).
+    pub cloth: ClothParams,
+    /// Cameras.
+    pub camera: CameraConfig,
+}
+
+impl GenConfig {
+    /// Defaults for `category` and `task`: 40 frames at 5 fps, 320×240 cameras, 7500 points per view.
+    pub fn new(category: Category, task: Task) -> Self {
+        Self {
+            category,
+            task,
+            frames: 40,
+            fps: 5.0,
+            seed: 0,
+            mesh: MeshOptions::default(),
+            cloth: ClothParams::default(),
+            camera: CameraConfig::default(),
+        }
+    }
+
+    fn validate(&self) -> Result<()> {
+        if self.frames == 0 || self.frames > 100_000 {
+            return Err(Error::invalid(format!(
+                "frames must be in 1..=100000, got {}",
+                self.frames
+            )));
+        }
+        let steps = 1.0 / (self.fps * self.cloth.dt);
+        if !(self.fps > 0.0) || (steps - steps.round()).abs() > 1e-3 || steps.round() < 1.0 {
+            return Err(Error::invalid(format!(
+                "fps {} must divide the simulation rate {} Hz",
+                self.fps,
+                1.0 / self.cloth.dt
+            )));
+        }
+        let c = &self.camera;
+        if c.width == 0
+            || c.height == 0
+            || c.width > 8192
+            || c.height > 8192
+            || c.points_per_view == 0
+        {
+            return Err(Error::invalid(
+                "camera size and points per view must be positive (≤ 8192 px)",
+            ));
+        }
+        if !(c.depth_noise >= 0.0) {
+            return Err(Error::invalid("depth noise must be ≥ 0"));
+        }
+        Ok(())
+    }
+}
+
+/// The fused partial point cloud of one frame.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct PointCloud {
+    /// World points.
+    pub points: Vec<[f32; 3]>,
+    /// Per-point NOCS (garment points); `[0, 0, 0]` for table points (cls = 1).
+    pub nocs: Vec<[f32; 3]>,
+    /// Colours: green-ish outside, orange-ish inside of the cloth, grey table.
+    pub rgb: Vec<[u8; 3]>,
+    /// 0 = garment, 1 = table.
+    pub cls: Vec<u8>,
+    /// Points per view.
+    pub sizes: Vec<i64>,
+    /// Which view each point comes from.
+    pub view: Vec<u8>,
+    /// Hit triangle per point (garment faces first; table triangles after them).
+    pub tri: Vec<u32>,
+    /// Barycentric weights of each point in its triangle.
+    pub bary: Vec<[f32; 3]>,
+}
+
+/// One generated frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SynthFrame {
+    /// Frame index in the video.
+    pub index: usize,
+    /// Simulation state and grips.
+    pub sim: SimFrame,
+    /// Fused point cloud of the four views.
+    pub cloud: PointCloud,
+}
+
+/// One generated video.
+#[derive(Debug, Clone)]
+pub struct SynthVideo {
+    /// Video index (the `video_id`).
+    pub video: u32,
+    /// Instance id of its garment.
+    pub instance: u32,
+    /// The garment.
+    pub garment: Garment,
+    /// The four cameras.
+    pub cameras: Vec<Camera>,
+    /// Frames.
+    pub frames: Vec<SynthFrame>,
+}
+
+/// The seeded random stream of video `video` under `seed`.
+pub fn video_rng(seed: u64, video: u32) -> ChaCha8Rng {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(video as u64 + 1);
+    rng
+}
+
+/// Generates video `video`: a new template garment instance (or `garment` when given), simulated through the
+/// task's script, rendered by four cameras.
+pub fn generate_video(
+    cfg: &GenConfig,
+    video: u32,
+    garment: Option<&Garment>,
+) -> Result<SynthVideo> {
+    cfg.validate()?;
+    let mut rng = video_rng(cfg.seed, video);
+    let owned;
+    let garment = match garment {
+        Some(g) => {
+            if g.category != cfg.category {
+                return Err(Error::invalid(
+                    "garment category differs from the configured category",
+                ));
+            }
+            g
+        }
+        None => {
+            owned = Garment::sample(cfg.category, &mut rng, cfg.mesh)?;
+            &owned
+        }
+    };
+    let frames = simulate(cfg, garment, &mut rng);
+    render_video(cfg, video, garment, frames, &mut rng)
+}
+
+/// Runs the task's script on `garment` and returns the recorded frames.
+pub fn simulate(cfg: &GenConfig, garment: &Garment, rng: &mut ChaCha8Rng) -> Vec<SimFrame> {
+    let mut params = cfg.cloth.clone();
+    // Stiffness varies per video, standing in for VR-Garment's randomised `maxBending`.
+    params.bend_compliance *= 10f32.powf(rng.random_range(-0.5..0.5));
+    // Collision thickness ≈ 0.5–0.8 edge lengths: thinner lets particles slip between layers, thicker fights
+    // the stretch constraints.
+    let e = garment.edge_length.max(1e-3);
+    params.thickness = params.thickness.clamp(0.5 * e, 0.8 * e);
+    let x0 = match cfg.task {
+        Task::Folding => script::flat_layout(garment, params.thickness, params.table_y, rng),
+        Task::Flattening => {
+            let h = rng.random_range(0.3..0.5);
+            script::random_drop(garment, h, params.table_y, rng)
+        }
+    };
+    let cloth = Cloth::new(garment, x0, params);
+    let every = (1.0 / (cfg.fps * cfg.cloth.dt)).round() as usize;
+    let mut s = Session::new(cloth, garment, every, cfg.frames);
+    let duration = cfg.frames as f32 / cfg.fps;
+    match cfg.task {
+        Task::Folding => script::run_folding(&mut s, rng, duration),
+        Task::Flattening => script::run_flattening(&mut s, rng, duration),
+    }
+    s.frames
+}
+
+/// The four cameras of a video: looking at `centre`, 90° apart in yaw from a random start.
+pub fn camera_rig(cfg: &CameraConfig, centre: [f32; 3], rng: &mut ChaCha8Rng) -> Vec<Camera> {
+    let intr = cfg.intr();
+    let yaw0: f32 = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
+    (0..4)
+        .map(|k| {
+            let d = rng.random_range(cfg.distance[0]..=cfg.distance[1]);
+            let pitch = rng
+                .random_range(cfg.pitch_deg[0]..=cfg.pitch_deg[1])
+                .to_radians();
+            let yaw = yaw0 + k as f32 * std::f32::consts::FRAC_PI_2;
+            let eye = [
+                centre[0] + d * pitch.cos() * yaw.sin(),
+                centre[1] + d * pitch.sin(),
+                centre[2] + d * pitch.cos() * yaw.cos(),
+            ];
+            Camera::look_at(intr, eye, centre)
+        })
+        .collect()
+}
+
+/// Renders recorded frames into a video.
+pub fn render_video(
+    cfg: &GenConfig,
+    video: u32,
+    garment: &Garment,
+    frames: Vec<SimFrame>,
+    rng: &mut ChaCha8Rng,
+) -> Result<SynthVideo> {
+    let (Some(first), Some(last)) = (frames.first(), frames.last()) else {
+        return Err(Error::invalid("simulation recorded no frames"));
+    };
+    // Look at the centre of the AABB over the first and last frames (VR-Garment's replay does the same).
+    let mut both = first.verts.clone();
+    both.extend_from_slice(&last.verts);
+    let bb = geom::aabb(&both).ok_or_else(|| Error::invalid("empty garment"))?;
+    let centre = [0, 1, 2].map(|k| 0.5 * (bb[0][k] + bb[1][k]));
+    let cameras = camera_rig(&cfg.camera, centre, rng);
+    let jitter: [f32; 3] = [
+        rng.random_range(-0.08..0.08),
+        rng.random_range(-0.08..0.08),
+        rng.random_range(-0.08..0.08),
+    ];
+    let mut out = Vec::with_capacity(frames.len());
+    for (index, sim) in frames.into_iter().enumerate() {
+        let cloud = render_cloud(
+            &cfg.camera,
+            &cameras,
+            garment,
+            &sim.verts,
+            jitter,
+            cfg.cloth.table_y,
+            rng,
+        )?;
+        out.push(SynthFrame { index, sim, cloud });
+    }
+    Ok(SynthVideo {
+        video,
+        instance: video,
+        garment: garment.clone(),
+        cameras,
+        frames: out,
+    })
+}
+
+/// Cloth colours (VR-Folding renders the outside green and the inside orange).
+const OUTSIDE: [f32; 3] = [0.25, 0.65, 0.30];
+const INSIDE: [f32; 3] = [0.90, 0.50, 0.15];
+const TABLE: [f32; 3] = [0.55, 0.52, 0.48];
+
+/// Renders the four views of the garment at `verts` and fuses them into one cloud.
+pub fn render_cloud(
+    cfg: &CameraConfig,
+    cameras: &[Camera],
+    garment: &Garment,
+    verts: &[[f32; 3]],
+    jitter: [f32; 3],
+    table_y: f32,
+    rng: &mut ChaCha8Rng,
+) -> Result<PointCloud> {
+    let nf = garment.faces.len() as u32;
+    let mut all_verts = verts.to_vec();
+    let mut faces = garment.faces.clone();
+    if cfg.table_points {
+        // A table patch under the garment's footprint, padded 10 cm: the table seen around the cloth.
+        let bb = geom::aabb(verts).ok_or_else(|| Error::invalid("empty garment"))?;
+        let (x0, x1, z0, z1) = (
+            bb[0][0] - 0.1,
+            bb[1][0] + 0.1,
+            bb[0][2] - 0.1,
+            bb[1][2] + 0.1,
+        );
+        let b = all_verts.len() as u32;
+        all_verts.extend_from_slice(&[
+            [x0, table_y, z0],
+            [x1, table_y, z0],
+            [x1, table_y, z1],
+            [x0, table_y, z1],
+        ]);
+        faces.push([b, b + 2, b + 1]);
+        faces.push([b, b + 3, b + 2]);
+    }
+    let normal = |f: [u32; 3]| {
+        let [a, b, c] = f.map(|i| all_verts[i as usize]);
+        geom::cross(geom::sub(b, a), geom::sub(c, a))
+    };
+    let noise = (cfg.depth_noise > 0.0)
+        .then(|| Normal::new(0.0f32, cfg.depth_noise))
+        .transpose()
+        .map_err(|e| Error::invalid(format!("depth noise: {e}")))?;
+    let mut pc = PointCloud::default();
+    for (vi, cam) in cameras.iter().enumerate() {
+        let g = render::rasterize(cam, &all_verts, &faces);
+        let hits: Vec<usize> = (0..g.tri.len()).filter(|&k| g.tri[k] != u32::MAX).collect();
+        let n = if hits.is_empty() {
+            0
+        } else {
+            cfg.points_per_view
+        };
+        let picks: Vec<usize> = if hits.len() >= n {
+            rand::seq::index::sample(rng, hits.len(), n).into_vec()
+        } else {
+            (0..n).map(|_| rng.random_range(0..hits.len())).collect()
+        };
+        for &h in &picks {
+            let k = hits[h];
+            let (t, b) = (g.tri[k], g.bary[k]);
+            let f = faces[t as usize];
+            let [pa, pb, pc_] = f.map(|i| all_verts[i as usize]);
+            let mut p = geom::blend(b, pa, pb, pc_);
+            if let Some(nd) = &noise {
+                // Displace along the viewing ray; labels stay those of the noise-free hit.
+                let ray = geom::sub(p, cam.eye);
+                let l = geom::norm(ray);
+                p = geom::add(p, geom::scale(ray, nd.sample(rng) / l));
+            }
+            let nrm = normal(f);
+            let view = geom::sub(p, cam.eye);
+            let cos = geom::dot(nrm, view) / (geom::norm(nrm) * geom::norm(view)).max(1e-12);
+            let shade = 0.35 + 0.65 * cos.abs();
+            let (base, cls, nocs) = if t < nf {
+                let [na, nb, nc] = f.map(|i| garment.nocs[i as usize]);
+                let col = if cos < 0.0 { OUTSIDE } else { INSIDE };
+                (
+                    [0, 1, 2].map(|c| (col[c] + jitter[c]).clamp(0.0, 1.0)),
+                    0u8,
+                    geom::blend(b, na, nb, nc),
+                )
+            } else {
+                (TABLE, 1u8, [0.0; 3])
+            };
+            pc.points.push(p);
+            pc.nocs.push(nocs);
+            pc.rgb
+                .push(base.map(|c| (c * shade * 255.0).round().clamp(0.0, 255.0) as u8));
+            pc.cls.push(cls);
+            pc.view.push(vi as u8);
+            pc.tri.push(t);
+            pc.bary.push(b);
+        }
+        pc.sizes.push(picks.len() as i64);
+    }
+    Ok(pc)
+}

@@ -1,0 +1,599 @@
+//! Manipulation scripts in the manner of VR-Folding's recordings: initial layouts (flat with light wrinkles for
+//! folding; dropped, lifted and released into a pile for flattening), then category fold plans or a flattening
+//! action loop, recorded every output step with the grip vertex ids of both hands.
+
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::data::Category;
+use crate::geom;
+use crate::synth::cloth::Cloth;
+use crate::synth::garment::Garment;
+
+/// One recorded frame of a simulation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimFrame {
+    /// Task-space vertex positions.
+    pub verts: Vec<[f32; 3]>,
+    /// Grip vertex ids of the left and right hand; `[-1]` when the hand holds nothing.
+    pub grips: [Vec<i32>; 2],
+    /// Grip points of the two hands, when they hold something.
+    pub hands: [Option<[f32; 3]>; 2],
+}
+
+/// A cloth with a recorder: steps the simulation and keeps every `every`-th state, up to `max_frames`.
+pub struct Session<'g> {
+    /// The simulated cloth.
+    pub cloth: Cloth,
+    /// The garment being simulated.
+    pub garment: &'g Garment,
+    /// Recorded frames.
+    pub frames: Vec<SimFrame>,
+    recording: bool,
+    every: usize,
+    steps: usize,
+    max_frames: usize,
+}
+
+impl<'g> Session<'g> {
+    /// A session recording every `every` frame steps, at most `max_frames` frames.
+    pub fn new(cloth: Cloth, garment: &'g Garment, every: usize, max_frames: usize) -> Self {
+        Self {
+            cloth,
+            garment,
+            frames: Vec::new(),
+            recording: false,
+            every: every.max(1),
+            steps: 0,
+            max_frames,
+        }
+    }
+
+    /// Starts recording (records the current state as the first frame).
+    pub fn start_recording(&mut self) {
+        self.recording = true;
+        self.steps = 0;
+        self.record();
+    }
+
+    /// Whether all frames are recorded.
+    pub fn done(&self) -> bool {
+        self.recording && self.frames.len() >= self.max_frames
+    }
+
+    fn record(&mut self) {
+        if self.frames.len() >= self.max_frames {
+            return;
+        }
+        let grips = [0, 1].map(|h| match &self.cloth.hands[h] {
+            Some(g) if !g.ids.is_empty() => g.ids.iter().map(|&i| i as i32).collect(),
+            _ => vec![-1],
+        });
+        self.frames.push(SimFrame {
+            verts: self.cloth.x.clone(),
+            grips,
+            hands: [self.cloth.hand_position(0), self.cloth.hand_position(1)],
+        });
+    }
+
+    /// Simulates `secs` seconds (stops early once all frames are recorded).
+    pub fn run(&mut self, secs: f32) {
+        let n = (secs / self.cloth.params.dt).round().max(0.0) as usize;
+        for _ in 0..n {
+            if self.done() {
+                return;
+            }
+            self.cloth.step();
+            if self.recording {
+                self.steps += 1;
+                if self.steps.is_multiple_of(self.every) {
+                    self.record();
+                }
+            }
+        }
+    }
+
+    /// Runs until all frames are recorded (the cloth keeps settling).
+    pub fn finish(&mut self) {
+        while self.recording && !self.done() {
+            self.run(self.cloth.params.dt * self.every as f32);
+        }
+    }
+
+    /// Grasps with `hand` at world point `p`.
+    pub fn grasp(&mut self, hand: usize, p: [f32; 3]) -> Vec<u32> {
+        self.cloth.grasp(hand, p)
+    }
+
+    /// Moves the given hands to their targets together over `duration` with arc `lift`, then runs the motion.
+    pub fn move_hands(&mut self, targets: &[(usize, [f32; 3])], duration: f32, lift: f32) {
+        for &(h, to) in targets {
+            self.cloth.move_hand(h, to, duration, lift);
+        }
+        self.run(duration);
+    }
+
+    /// Releases both hands.
+    pub fn release_all(&mut self) {
+        self.cloth.release(0);
+        self.cloth.release(1);
+    }
+}
+
+/// A 2D similarity-free rigid pose mapping pattern `(u, v)` to world `(x, z)`, possibly mirrored (garment lying
+/// back up).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Pose2 {
+    /// Rotation (or rotation∘mirror) matrix rows.
+    pub m: [[f32; 2]; 2],
+    /// Translation.
+    pub t: [f32; 2],
+}
+
+impl Pose2 {
+    /// Maps a pattern point to world `(x, z)`.
+    pub fn apply(&self, p: [f32; 2]) -> [f32; 2] {
+        [
+            self.m[0][0] * p[0] + self.m[0][1] * p[1] + self.t[0],
+            self.m[1][0] * p[0] + self.m[1][1] * p[1] + self.t[1],
+        ]
+    }
+}
+
+/// Least-squares rigid fit (2D Kabsch, rotation or mirrored rotation, whichever fits better) of the world
+/// `(x, z)` of `x` to the pattern coordinates.
+pub fn fit_pose(x: &[[f32; 3]], pattern: &[[f32; 2]]) -> Pose2 {
+    let n = x.len() as f64;
+    let mut cp = [0.0f64; 2];
+    let mut cq = [0.0f64; 2];
+    for (p, q) in pattern.iter().zip(x) {
+        cp[0] += p[0] as f64 / n;
+        cp[1] += p[1] as f64 / n;
+        cq[0] += q[0] as f64 / n;
+        cq[1] += q[2] as f64 / n;
+    }
+    let mut best: Option<(f64, Pose2)> = None;
+    for mirror in [1.0f64, -1.0] {
+        let (mut sd, mut sc) = (0.0, 0.0);
+        for (p, q) in pattern.iter().zip(x) {
+            let a = [mirror * (p[0] as f64 - cp[0]), p[1] as f64 - cp[1]];
+            let b = [q[0] as f64 - cq[0], q[2] as f64 - cq[1]];
+            sd += a[0] * b[0] + a[1] * b[1];
+            sc += a[0] * b[1] - a[1] * b[0];
+        }
+        let th = sc.atan2(sd);
+        let (c, s) = (th.cos(), th.sin());
+        let m = [[c * mirror, -s], [s * mirror, c]];
+        let t = [
+            cq[0] - (m[0][0] * cp[0] + m[0][1] * cp[1]),
+            cq[1] - (m[1][0] * cp[0] + m[1][1] * cp[1]),
+        ];
+        let pose = Pose2 {
+            m: m.map(|r| r.map(|v| v as f32)),
+            t: t.map(|v| v as f32),
+        };
+        let err: f64 = pattern
+            .iter()
+            .zip(x)
+            .map(|(p, q)| {
+                let w = pose.apply(*p);
+                ((w[0] - q[0]).powi(2) + (w[1] - q[2]).powi(2)) as f64
+            })
+            .sum();
+        if best.as_ref().is_none_or(|(e, _)| err < *e) {
+            best = Some((err, pose));
+        }
+    }
+    best.map(|(_, p)| p).unwrap_or(Pose2 {
+        m: [[1.0, 0.0], [0.0, 1.0]],
+        t: [0.0, 0.0],
+    })
+}
+
+/// Area of the table covered by the cloth seen from above (m²), on a 1 cm grid.
+pub fn covered_area(x: &[[f32; 3]], faces: &[[u32; 3]]) -> f32 {
+    let cell = 0.01f32;
+    let Some(bb) = geom::aabb(x) else { return 0.0 };
+    let (nx, nz) = (
+        ((bb[1][0] - bb[0][0]) / cell).ceil() as usize + 1,
+        ((bb[1][2] - bb[0][2]) / cell).ceil() as usize + 1,
+    );
+    let mut occ = vec![false; nx * nz];
+    for f in faces {
+        let p = f.map(|i| {
+            [
+                (x[i as usize][0] - bb[0][0]) / cell,
+                (x[i as usize][2] - bb[0][2]) / cell,
+            ]
+        });
+        let area =
+            (p[1][0] - p[0][0]) * (p[2][1] - p[0][1]) - (p[2][0] - p[0][0]) * (p[1][1] - p[0][1]);
+        if area.abs() < 1e-9 {
+            continue;
+        }
+        let (x0, x1) = (
+            p.iter()
+                .map(|q| q[0])
+                .fold(f32::MAX, f32::min)
+                .floor()
+                .max(0.0) as usize,
+            (p.iter().map(|q| q[0]).fold(f32::MIN, f32::max).ceil() as usize).min(nx - 1),
+        );
+        let (z0, z1) = (
+            p.iter()
+                .map(|q| q[1])
+                .fold(f32::MAX, f32::min)
+                .floor()
+                .max(0.0) as usize,
+            (p.iter().map(|q| q[1]).fold(f32::MIN, f32::max).ceil() as usize).min(nz - 1),
+        );
+        for iz in z0..=z1 {
+            for ix in x0..=x1 {
+                let c = [ix as f32 + 0.5, iz as f32 + 0.5];
+                let e = |a: [f32; 2], b: [f32; 2]| {
+                    (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+                };
+                let (e0, e1, e2) = (e(p[0], p[1]), e(p[1], p[2]), e(p[2], p[0]));
+                if (e0 >= 0.0 && e1 >= 0.0 && e2 >= 0.0) || (e0 <= 0.0 && e1 <= 0.0 && e2 <= 0.0) {
+                    occ[iz * nx + ix] = true;
+                }
+            }
+        }
+    }
+    occ.iter().filter(|&&o| o).count() as f32 * cell * cell
+}
+
+/// Flat layout for folding: the canonical shape squashed onto the table (front up or back up, random yaw) with
+/// light smooth wrinkles, a few centimetres above the table.
+pub fn flat_layout(
+    g: &Garment,
+    thickness: f32,
+    table_y: f32,
+    rng: &mut ChaCha8Rng,
+) -> Vec<[f32; 3]> {
+    let zmax = g
+        .canonical
+        .iter()
+        .map(|p| p[2].abs())
+        .fold(1e-3f32, f32::max);
+    // Layers 1.2 thickness apart at full depth, so self-collision starts out resolved.
+    let squash = 0.6 * thickness / zmax;
+    let flip = rng.random_bool(0.5);
+    let yaw: f32 = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
+    let amp: f32 = rng.random_range(0.005..0.02);
+    let (k1, k2): (f32, f32) = (rng.random_range(6.0..14.0), rng.random_range(6.0..14.0));
+    let (ph1, ph2): (f32, f32) = (rng.random_range(0.0..6.28), rng.random_range(0.0..6.28));
+    let ymid = 0.5 * g.keypoints.length;
+    let base = table_y + 0.5 * thickness + 0.6 * thickness + 0.03;
+    let (c, s) = (yaw.cos(), yaw.sin());
+    g.canonical
+        .iter()
+        .map(|p| {
+            let (x, z, h) = if flip {
+                (-p[0], -(p[1] - ymid), -p[2] * squash)
+            } else {
+                (p[0], -(p[1] - ymid), p[2] * squash)
+            };
+            let wr = amp * 0.5 * (1.0 + (k1 * x + ph1).sin() * (k2 * z + ph2).sin());
+            [c * x + s * z, base + h + wr, -s * x + c * z]
+        })
+        .collect()
+}
+
+/// The canonical shape under a uniformly random rotation, its lowest point `height` above the table.
+pub fn random_drop(g: &Garment, height: f32, table_y: f32, rng: &mut ChaCha8Rng) -> Vec<[f32; 3]> {
+    // Uniform random unit quaternion (Shoemake).
+    let (u1, u2, u3): (f32, f32, f32) = (rng.random(), rng.random(), rng.random());
+    let tau = std::f32::consts::TAU;
+    let q = [
+        (1.0 - u1).sqrt() * (tau * u2).sin(),
+        (1.0 - u1).sqrt() * (tau * u2).cos(),
+        u1.sqrt() * (tau * u3).sin(),
+        u1.sqrt() * (tau * u3).cos(),
+    ];
+    let (x, y, z, w) = (q[0], q[1], q[2], q[3]);
+    let r = [
+        [
+            1.0 - 2.0 * (y * y + z * z),
+            2.0 * (x * y - z * w),
+            2.0 * (x * z + y * w),
+        ],
+        [
+            2.0 * (x * y + z * w),
+            1.0 - 2.0 * (x * x + z * z),
+            2.0 * (y * z - x * w),
+        ],
+        [
+            2.0 * (x * z - y * w),
+            2.0 * (y * z + x * w),
+            1.0 - 2.0 * (x * x + y * y),
+        ],
+    ];
+    let ymid = 0.5 * g.keypoints.length;
+    let rot: Vec<[f32; 3]> = g
+        .canonical
+        .iter()
+        .map(|p| {
+            let p = [p[0], p[1] - ymid, p[2]];
+            [geom::dot(r[0], p), geom::dot(r[1], p), geom::dot(r[2], p)]
+        })
+        .collect();
+    let miny = rot.iter().map(|p| p[1]).fold(f32::MAX, f32::min);
+    rot.into_iter()
+        .map(|p| [p[0], p[1] - miny + table_y + height, p[2]])
+        .collect()
+}
+
+/// Height of the cloth surface at world `(x, z)`: the highest vertex within 2 cm, or the table.
+fn surface_height(x: &[[f32; 3]], xz: [f32; 2], table_y: f32) -> f32 {
+    x.iter()
+        .filter(|p| (p[0] - xz[0]).powi(2) + (p[2] - xz[1]).powi(2) < 0.02 * 0.02)
+        .map(|p| p[1])
+        .fold(table_y, f32::max)
+}
+
+/// Reflects pattern point `p` across the line through `a` with direction `d` (unit).
+fn reflect(p: [f32; 2], a: [f32; 2], d: [f32; 2]) -> [f32; 2] {
+    let r = [p[0] - a[0], p[1] - a[1]];
+    let along = r[0] * d[0] + r[1] * d[1];
+    let foot = [a[0] + along * d[0], a[1] + along * d[1]];
+    [2.0 * foot[0] - p[0], 2.0 * foot[1] - p[1]]
+}
+
+/// One fold: grasp these pattern points (one per hand) and place them across the fold line.
+struct Fold {
+    grasp: Vec<(usize, [f32; 2])>,
+    line_point: [f32; 2],
+    line_dir: [f32; 2],
+}
+
+fn fold_plan(g: &Garment, rng: &mut ChaCha8Rng) -> Vec<Fold> {
+    let kp = &g.keypoints;
+    let bw = kp.body_half_width;
+    let l = kp.length;
+    let vertical = |u: f32| ([u, 0.0], [0.0, 1.0]);
+    let horizontal = |v: f32| ([0.0, v], [1.0, 0.0]);
+    let hem_up = |rng: &mut ChaCha8Rng, pts: [[f32; 2]; 2]| {
+        let (a, d) = horizontal(l * rng.random_range(0.45..0.55));
+        Fold {
+            grasp: vec![(0, pts[0]), (1, pts[1])],
+            line_point: a,
+            line_dir: d,
+        }
+    };
+    let mut plan = Vec::new();
+    match g.category {
+        Category::Shirt | Category::Top => {
+            let sides_in = rng.random_bool(if g.category == Category::Shirt {
+                0.7
+            } else {
+                0.6
+            });
+            if sides_in {
+                let left_first = rng.random_bool(0.5);
+                let order = if left_first { [0usize, 1] } else { [1, 0] };
+                for side in order {
+                    let f = rng.random_range(0.2..0.33);
+                    let sign = if side == 0 { -1.0 } else { 1.0 };
+                    let (a, d) = vertical(sign * bw * (1.0 - 2.0 * f));
+                    let grasp = match kp.cuffs {
+                        Some(c) => vec![(side, c[side])],
+                        None => vec![(0, kp.hem[side]), (1, kp.top[side])],
+                    };
+                    plan.push(Fold {
+                        grasp,
+                        line_point: a,
+                        line_dir: d,
+                    });
+                }
+                plan.push(hem_up(rng, kp.hem));
+            } else {
+                // In half, left onto right, then the hem up on the remaining half.
+                let (a, d) = vertical(0.0);
+                plan.push(Fold {
+                    grasp: vec![(0, kp.hem[0]), (1, kp.top[0])],
+                    line_point: a,
+                    line_dir: d,
+                });
+                plan.push(hem_up(rng, [[0.0, 0.0], kp.hem[1]]));
+            }
+        }
+        Category::Pants | Category::Skirt => {
+            let (a, d) = vertical(0.0);
+            plan.push(Fold {
+                grasp: vec![(0, kp.hem[0]), (1, kp.top[0])],
+                line_point: a,
+                line_dir: d,
+            });
+            // The remaining (right) half's hem: its outer corner and the point nearest the centre line.
+            let inner = g
+                .pattern
+                .iter()
+                .filter(|p| p[1] < 0.03 * l && p[0] >= 0.0)
+                .map(|p| [p[0], 0.0])
+                .fold(
+                    [kp.hem[1][0], 0.0],
+                    |acc, p| if p[0] < acc[0] { p } else { acc },
+                );
+            plan.push(hem_up(rng, [inner, kp.hem[1]]));
+        }
+    }
+    plan
+}
+
+/// The folding script: settle the flat layout (unrecorded), then record while executing the fold plan in
+/// `duration` seconds of recording; the rest of the recording lets the folded garment settle.
+pub fn run_folding(s: &mut Session, rng: &mut ChaCha8Rng, duration: f32) {
+    let table = s.cloth.params.table_y;
+    let t = s.cloth.params.thickness;
+    s.run(1.0);
+    s.start_recording();
+    let pose = fit_pose(&s.cloth.x, &s.garment.pattern);
+    let plan = fold_plan(s.garment, rng);
+    let per = ((duration - 0.6) / plan.len() as f32).max(0.8);
+    s.run(0.4);
+    for (k, fold) in plan.iter().enumerate() {
+        if s.done() {
+            return;
+        }
+        let mut targets = Vec::new();
+        let mut max_dist = 0.0f32;
+        for &(hand, p) in &fold.grasp {
+            // Small grasp offsets (±1.5 cm), as a person never grasps exactly the corner.
+            let p = [
+                p[0] + rng.random_range(-0.015..0.015),
+                p[1] + rng.random_range(-0.015..0.015),
+            ];
+            let w = pose.apply(p);
+            let y = surface_height(&s.cloth.x, w, table);
+            s.grasp(hand, [w[0], y, w[1]]);
+            let q = pose.apply(reflect(p, fold.line_point, fold.line_dir));
+            let layers = (k + 2) as f32;
+            let ty = table + layers * t + 0.01;
+            max_dist = max_dist.max(((q[0] - w[0]).powi(2) + (q[1] - w[1]).powi(2)).sqrt());
+            targets.push((hand, [q[0], ty, q[1]]));
+        }
+        let lift = (0.5 * max_dist).clamp(0.05, 0.25) * rng.random_range(0.8..1.2);
+        s.move_hands(&targets, 0.7 * per, lift);
+        s.release_all();
+        s.run(0.3 * per);
+    }
+    s.finish();
+}
+
+/// The flattening script: drop crumpled (unrecorded), then record a two-handed lift-and-lay and pick-and-place
+/// corrections until the covered area reaches 90 % of the flat area or the recording ends.
+pub fn run_flattening(s: &mut Session, rng: &mut ChaCha8Rng, duration: f32) {
+    let table = s.cloth.params.table_y;
+    // Crumple (VR-Garment): fall under reduced gravity, lift a random top-layer vertex, release.
+    s.cloth.params.gravity = -3.0;
+    s.run(1.2);
+    s.cloth.params.gravity = -9.81;
+    let top = {
+        let x = &s.cloth.x;
+        let ymax = x.iter().map(|p| p[1]).fold(f32::MIN, f32::max);
+        let cands: Vec<usize> = (0..x.len()).filter(|&i| x[i][1] > ymax - 0.03).collect();
+        cands[rng.random_range(0..cands.len())]
+    };
+    let p = s.cloth.x[top];
+    s.grasp(0, p);
+    let lift_to = [
+        p[0] + rng.random_range(-0.1..0.1),
+        table + rng.random_range(0.4..0.6),
+        p[2] + rng.random_range(-0.1..0.1),
+    ];
+    s.move_hands(&[(0, lift_to)], 1.0, 0.0);
+    s.run(0.4);
+    s.release_all();
+    s.run(1.2);
+    s.start_recording();
+    let scale = (duration / 6.5).clamp(0.6, 1.5);
+    s.run(0.4 * scale);
+    let mut first = true;
+    while !s.done() {
+        let cov = covered_area(&s.cloth.x, &s.garment.faces) / s.garment.flat_area;
+        if cov > 0.9 {
+            break;
+        }
+        if first {
+            lift_and_lay(s, rng, scale);
+            first = false;
+        } else {
+            pick_and_place(s, rng, scale);
+        }
+    }
+    s.finish();
+}
+
+/// The vertex whose pattern point is nearest `p`, preferring the highest one among near ties (the visible layer).
+fn vertex_near_pattern(s: &Session, p: [f32; 2]) -> usize {
+    let pat = &s.garment.pattern;
+    let d = |i: usize| (pat[i][0] - p[0]).powi(2) + (pat[i][1] - p[1]).powi(2);
+    let best = (0..pat.len())
+        .min_by(|&a, &b| d(a).total_cmp(&d(b)))
+        .unwrap_or(0);
+    let dmin = d(best).sqrt() + 0.02;
+    (0..pat.len())
+        .filter(|&i| d(i).sqrt() <= dmin)
+        .max_by(|&a, &b| s.cloth.x[a][1].total_cmp(&s.cloth.x[b][1]).then(b.cmp(&a)))
+        .unwrap_or(best)
+}
+
+fn lift_and_lay(s: &mut Session, rng: &mut ChaCha8Rng, scale: f32) {
+    let table = s.cloth.params.table_y;
+    let kp = s.garment.keypoints.clone();
+    let ids = [
+        vertex_near_pattern(s, kp.top[0]),
+        vertex_near_pattern(s, kp.top[1]),
+    ];
+    let sep =
+        ((kp.top[1][0] - kp.top[0][0]).powi(2) + (kp.top[1][1] - kp.top[0][1]).powi(2)).sqrt();
+    let bb = geom::aabb(&s.cloth.x).unwrap_or([[0.0; 3]; 2]);
+    let c = [0.5 * (bb[0][0] + bb[1][0]), 0.5 * (bb[0][2] + bb[1][2])];
+    let ang: f32 = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
+    let d = [ang.cos(), ang.sin()];
+    let e = [-d[1], d[0]];
+    for (hand, &i) in ids.iter().enumerate() {
+        let p = s.cloth.x[i];
+        s.grasp(hand, p);
+    }
+    let height = table + kp.length + rng.random_range(0.1..0.2);
+    let half = 0.5 * kp.length;
+    let at = |along: f32, side: f32, y: f32| {
+        [
+            c[0] + d[0] * along + e[0] * side,
+            y,
+            c[1] + d[1] * along + e[1] * side,
+        ]
+    };
+    let up = [
+        (0, at(-0.5 * half, -0.5 * sep, height)),
+        (1, at(-0.5 * half, 0.5 * sep, height)),
+    ];
+    s.move_hands(&up, 1.2 * scale, 0.0);
+    s.run(0.3 * scale);
+    let down = [
+        (0, at(half, -0.5 * sep, table + 0.03)),
+        (1, at(half, 0.5 * sep, table + 0.03)),
+    ];
+    s.move_hands(&down, 1.2 * scale, 0.0);
+    s.release_all();
+    s.run(0.5 * scale);
+}
+
+fn pick_and_place(s: &mut Session, rng: &mut ChaCha8Rng, scale: f32) {
+    let table = s.cloth.params.table_y;
+    let x = s.cloth.x.clone();
+    let pose = fit_pose(&x, &s.garment.pattern);
+    // Top-layer vertices: highest in their 2 cm column.
+    let cell = 0.02f32;
+    let key = |p: &[f32; 3]| ((p[0] / cell).floor() as i64, (p[2] / cell).floor() as i64);
+    let mut top: std::collections::BTreeMap<(i64, i64), usize> = Default::default();
+    for (i, p) in x.iter().enumerate() {
+        let e = top.entry(key(p)).or_insert(i);
+        if x[*e][1] < p[1] {
+            *e = i;
+        }
+    }
+    let err = |i: usize| {
+        let w = pose.apply(s.garment.pattern[i]);
+        ((w[0] - x[i][0]).powi(2) + (w[1] - x[i][2]).powi(2)).sqrt()
+    };
+    let Some(&i) = top
+        .values()
+        .max_by(|&&a, &&b| err(a).total_cmp(&err(b)).then(b.cmp(&a)))
+    else {
+        s.run(0.5);
+        return;
+    };
+    let target = pose.apply(s.garment.pattern[i]);
+    s.grasp(0, x[i]);
+    let lift = rng.random_range(0.1..0.2);
+    s.move_hands(
+        &[(0, [target[0], table + 0.03, target[1]])],
+        0.9 * scale,
+        lift,
+    );
+    s.release_all();
+    s.run(0.4 * scale);
+}

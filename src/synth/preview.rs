@@ -14,9 +14,8 @@ use crate::{Error, Result};
 const CELL_W: usize = 320;
 const CELL_H: usize = 240;
 
-/// A preview camera 1.3 m from the centre of the video's first frame, 60° down, at camera 0's yaw.
-fn preview_camera(video: &SynthVideo) -> Camera {
-    let verts = &video.frames[0].sim.verts;
+/// A preview camera 1.3 m from the centre of `verts`, 60° down, at camera 0's yaw.
+fn preview_camera(video: &SynthVideo, verts: &[[f32; 3]]) -> Camera {
     let bb = geom::aabb(verts).unwrap_or([[0.0; 3]; 2]);
     let c = [0, 1, 2].map(|k| 0.5 * (bb[0][k] + bb[1][k]));
     let dir = video
@@ -57,7 +56,6 @@ pub fn contact_sheet(video: &SynthVideo, path: &Path, max_frames: usize) -> Resu
             }
         })
         .collect();
-    let cam = preview_camera(video);
     let mut img = RgbImage::from_pixel(
         (2 * CELL_W) as u32,
         (rows * CELL_H) as u32,
@@ -65,6 +63,7 @@ pub fn contact_sheet(video: &SynthVideo, path: &Path, max_frames: usize) -> Resu
     );
     for (r, &fi) in picks.iter().enumerate() {
         let f = &video.frames[fi];
+        let cam = preview_camera(video, &f.sim.verts);
         let oy = r * CELL_H;
         // Left: the partial cloud, splatted 2×2 with a z-buffer.
         let mut zbuf = vec![f32::INFINITY; CELL_W * CELL_H];

@@ -324,14 +324,6 @@ pub fn random_drop(g: &Garment, height: f32, table_y: f32, rng: &mut ChaCha8Rng)
         .collect()
 }
 
-/// Height of the cloth surface at world `(x, z)`: the highest vertex within 2 cm, or the table.
-fn surface_height(x: &[[f32; 3]], xz: [f32; 2], table_y: f32) -> f32 {
-    x.iter()
-        .filter(|p| (p[0] - xz[0]).powi(2) + (p[2] - xz[1]).powi(2) < 0.02 * 0.02)
-        .map(|p| p[1])
-        .fold(table_y, f32::max)
-}
-
 /// Reflects pattern point `p` across the line through `a` with direction `d` (unit).
 fn reflect(p: [f32; 2], a: [f32; 2], d: [f32; 2]) -> [f32; 2] {
     let r = [p[0] - a[0], p[1] - a[1]];
@@ -376,10 +368,9 @@ fn fold_plan(g: &Garment, rng: &mut ChaCha8Rng) -> Vec<Fold> {
                     let f = rng.random_range(0.2..0.33);
                     let sign = if side == 0 { -1.0 } else { 1.0 };
                     let (a, d) = vertical(sign * bw * (1.0 - 2.0 * f));
-                    let grasp = match kp.cuffs {
-                        Some(c) => vec![(side, c[side])],
-                        None => vec![(0, kp.hem[side]), (1, kp.top[side])],
-                    };
+                    // Two hands along that side: the cuff (or shoulder) and the hem corner.
+                    let upper = kp.cuffs.map_or(kp.top[side], |c| c[side]);
+                    let grasp = vec![(0, kp.hem[side]), (1, upper)];
                     plan.push(Fold {
                         grasp,
                         line_point: a,
@@ -438,19 +429,23 @@ pub fn run_folding(s: &mut Session, rng: &mut ChaCha8Rng, duration: f32) {
         }
         let mut targets = Vec::new();
         let mut max_dist = 0.0f32;
+        // The fold line in world (x, z), from the layout pose fitted at the start.
+        let a = pose.apply(fold.line_point);
+        let d = [
+            pose.m[0][0] * fold.line_dir[0] + pose.m[0][1] * fold.line_dir[1],
+            pose.m[1][0] * fold.line_dir[0] + pose.m[1][1] * fold.line_dir[1],
+        ];
         for &(hand, p) in &fold.grasp {
-            // Small grasp offsets (±1.5 cm), as a person never grasps exactly the corner.
-            let p = [
-                p[0] + rng.random_range(-0.015..0.015),
-                p[1] + rng.random_range(-0.015..0.015),
-            ];
-            let w = pose.apply(p);
-            let y = surface_height(&s.cloth.x, w, table);
-            s.grasp(hand, [w[0], y, w[1]]);
-            let q = pose.apply(reflect(p, fold.line_point, fold.line_dir));
+            // Small grasp offsets (±1.5 cm), as a person never grasps exactly the corner. The grasped vertex is
+            // found by its pattern point, so a keypoint moved by an earlier fold is grasped where it now lies.
+            let p = [p[0] + rng.random_range(-0.015..0.015), p[1] + rng.random_range(-0.015..0.015)];
+            let vi = vertex_near_pattern(s, p);
+            let w = s.cloth.x[vi];
+            s.grasp(hand, w);
+            let q = reflect([w[0], w[2]], a, d);
             let layers = (k + 2) as f32;
             let ty = table + layers * t + 0.01;
-            max_dist = max_dist.max(((q[0] - w[0]).powi(2) + (q[1] - w[1]).powi(2)).sqrt());
+            max_dist = max_dist.max(((q[0] - w[0]).powi(2) + (q[1] - w[2]).powi(2)).sqrt());
             targets.push((hand, [q[0], ty, q[1]]));
         }
         let lift = (0.5 * max_dist).clamp(0.05, 0.25) * rng.random_range(0.8..1.2);

@@ -1,0 +1,151 @@
+//! Generates a VR-Folding-like synthetic data set.
+//!
+//! ```text
+//! cargo run --release --example generate -- --category shirt --task folding --videos 4 --frames 40 \
+//!     --seed 0 --out data/shirt-folding.zarr [--garment-mesh FILE.obj --up y] [--preview DIR]
+//! ```
+//! Videos are simulated in parallel (rayon); frames are written from one thread.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::Parser;
+use gaptdar::data::{Category, Task};
+use gaptdar::synth::{self, garment::Garment, GenConfig};
+use indicatif::{ProgressBar, ProgressStyle};
+use rayon::prelude::*;
+
+#[derive(Parser, Debug)]
+#[command(about = "Generate VR-Folding-like synthetic garment videos")]
+struct Args {
+    /// shirt | pants | top | skirt (dataset names Tshirt, Trousers, … also accepted)
+    #[arg(long)]
+    category: String,
+    /// folding | flattening
+    #[arg(long, default_value = "folding")]
+    task: String,
+    /// Number of videos.
+    #[arg(long, default_value_t = 4)]
+    videos: u32,
+    /// Frames per video.
+    #[arg(long, default_value_t = 40)]
+    frames: usize,
+    /// Output frames per second.
+    #[arg(long, default_value_t = 5.0)]
+    fps: f32,
+    /// Master seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output category root (a zarr group in the VR-Folding layout).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Use this rest-pose mesh (metres, .obj or .ply) instead of procedural templates.
+    #[arg(long)]
+    garment_mesh: Option<PathBuf>,
+    /// Up axis of --garment-mesh: y or z.
+    #[arg(long, default_value = "y")]
+    up: char,
+    /// Write PNG contact sheets of each video here.
+    #[arg(long)]
+    preview: Option<PathBuf>,
+    /// Camera image width and height.
+    #[arg(long, default_value_t = 320)]
+    width: usize,
+    #[arg(long, default_value_t = 240)]
+    height: usize,
+    /// Horizontal field of view (degrees).
+    #[arg(long, default_value_t = 60.0)]
+    hfov: f32,
+    /// Explicit intrinsics fx,fy,cx,cy (overrides --hfov).
+    #[arg(long, value_delimiter = ',', num_args = 4)]
+    intrinsics: Option<Vec<f32>>,
+    /// Points per view (VR-Folding: 7500).
+    #[arg(long, default_value_t = 7500)]
+    points_per_view: usize,
+    /// Gaussian depth noise σ in metres (0 = off, as VR-Folding).
+    #[arg(long, default_value_t = 0.0)]
+    depth_noise: f32,
+    /// Template target vertex count.
+    #[arg(long, default_value_t = 2200)]
+    vertices: usize,
+    /// Worker threads (0 = all cores).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+}
+
+fn main() -> Result<()> {
+    let args = Args::parse();
+    let category: Category = args.category.parse().context("--category")?;
+    let task: Task = args.task.parse().context("--task")?;
+    if args.threads > 0 {
+        rayon::ThreadPoolBuilder::new().num_threads(args.threads).build_global()?;
+    }
+    let mut cfg = GenConfig::new(category, task);
+    cfg.frames = args.frames;
+    cfg.fps = args.fps;
+    cfg.seed = args.seed;
+    cfg.mesh.target_vertices = args.vertices;
+    cfg.camera.width = args.width;
+    cfg.camera.height = args.height;
+    cfg.camera.hfov_deg = args.hfov;
+    cfg.camera.intrinsics = args.intrinsics.as_ref().map(|v| [v[0], v[1], v[2], v[3]]);
+    cfg.camera.points_per_view = args.points_per_view;
+    cfg.camera.depth_noise = args.depth_noise;
+    let custom = match &args.garment_mesh {
+        Some(p) => {
+            let mesh = gaptdar::geom::load_mesh(p)?;
+            Some(Garment::from_mesh(&mesh, category, args.up).with_context(|| format!("{}", p.display()))?)
+        }
+        None => None,
+    };
+    if let Some(dir) = &args.preview {
+        std::fs::create_dir_all(dir)?;
+    }
+    let bar = ProgressBar::new(args.videos as u64 * args.frames as u64);
+    bar.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} frames {elapsed_precise} eta {eta}")?);
+    let start = Instant::now();
+    let done = AtomicUsize::new(0);
+    if args.out.is_some() {
+        anyhow::bail!("--out needs the VR-Folding writer of issue 2, which is not merged into this branch yet");
+    }
+    // Generate in parallel in chunks of the pool size (bounded memory), write each chunk in video order.
+    let chunk = rayon::current_num_threads().max(1) as u32;
+    let mut sim_frames = 0usize;
+    for c0 in (0..args.videos).step_by(chunk as usize) {
+        let ids: Vec<u32> = (c0..(c0 + chunk).min(args.videos)).collect();
+        let videos: Vec<_> = ids
+            .par_iter()
+            .map(|&v| {
+                let r = synth::generate_video(&cfg, v, custom.as_ref());
+                done.fetch_add(1, Ordering::Relaxed);
+                bar.inc(args.frames as u64);
+                r
+            })
+            .collect::<std::result::Result<_, _>>()?;
+        for video in &videos {
+            sim_frames += video.frames.len();
+            if let Some(dir) = &args.preview {
+                let path = dir.join(format!(
+                    "{}_{}_{:06}.png",
+                    category.dataset_name(),
+                    format!("{task:?}").to_lowercase(),
+                    video.video
+                ));
+                synth::preview::contact_sheet(video, &path, 5)?;
+            }
+        }
+    }
+    bar.finish();
+    let secs = start.elapsed().as_secs_f64();
+    println!(
+        "{} videos, {} frames in {:.1} s ({:.2} frames/s, {} threads)",
+        args.videos,
+        sim_frames,
+        secs,
+        sim_frames as f64 / secs,
+        rayon::current_num_threads()
+    );
+    Ok(())
+}

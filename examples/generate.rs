@@ -80,7 +80,9 @@ fn main() -> Result<()> {
     let category: Category = args.category.parse().context("--category")?;
     let task: Task = args.task.parse().context("--task")?;
     if args.threads > 0 {
-        rayon::ThreadPoolBuilder::new().num_threads(args.threads).build_global()?;
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(args.threads)
+            .build_global()?;
     }
     let mut cfg = GenConfig::new(category, task);
     cfg.frames = args.frames;
@@ -96,7 +98,10 @@ fn main() -> Result<()> {
     let custom = match &args.garment_mesh {
         Some(p) => {
             let mesh = gaptdar::geom::load_mesh(p)?;
-            Some(Garment::from_mesh(&mesh, category, args.up).with_context(|| format!("{}", p.display()))?)
+            Some(
+                Garment::from_mesh(&mesh, category, args.up)
+                    .with_context(|| format!("{}", p.display()))?,
+            )
         }
         None => None,
     };
@@ -104,12 +109,15 @@ fn main() -> Result<()> {
         std::fs::create_dir_all(dir)?;
     }
     let bar = ProgressBar::new(args.videos as u64 * args.frames as u64);
-    bar.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} frames {elapsed_precise} eta {eta}")?);
+    bar.set_style(ProgressStyle::with_template(
+        "{bar:40} {pos}/{len} frames {elapsed_precise} eta {eta}",
+    )?);
     let start = Instant::now();
     let done = AtomicUsize::new(0);
-    if args.out.is_some() {
-        anyhow::bail!("--out needs the VR-Folding writer of issue 2, which is not merged into this branch yet");
-    }
+    let mut writer = match &args.out {
+        Some(out) => Some(synth::output::open_writer(out, category)?),
+        None => None,
+    };
     // Generate in parallel in chunks of the pool size (bounded memory), write each chunk in video order.
     let chunk = rayon::current_num_threads().max(1) as u32;
     let mut sim_frames = 0usize;
@@ -135,7 +143,13 @@ fn main() -> Result<()> {
                 ));
                 synth::preview::contact_sheet(video, &path, 5)?;
             }
+            if let Some(w) = writer.as_mut() {
+                synth::output::write_video(w, video)?;
+            }
         }
+    }
+    if let Some(w) = writer {
+        w.finish()?;
     }
     bar.finish();
     let secs = start.elapsed().as_secs_f64();

@@ -6,8 +6,8 @@
 
 pub mod data;
 pub mod error;
+pub mod geom;
 pub mod metrics;
+pub mod synth;
 
 pub use error::{Error, Result};
-pub mod geom;
-pub mod synth;

@@ -1,9 +1,10 @@
-//! Geometry utilities on plain arrays: triangle meshes, mesh IO (OBJ, PLY), welding, manifold checks, and the
+//! Geometry on the CPU side: nearest neighbours ([`knn`]), triangle meshes, mesh IO (OBJ, PLY), welding, manifold checks, and the
 //! point–triangle / ray–triangle queries the synthetic data generator and its tests use.
 //!
 //! Positions are `[f32; 3]` in metres; faces are `[u32; 3]` vertex indices.
 
 pub mod io;
+pub mod knn;
 
 use std::collections::HashMap;
 

@@ -10,6 +10,7 @@
 
 pub mod cloth;
 pub mod garment;
+pub mod output;
 pub mod preview;
 pub mod render;
 pub mod script;

@@ -438,7 +438,10 @@ pub fn run_folding(s: &mut Session, rng: &mut ChaCha8Rng, duration: f32) {
         for &(hand, p) in &fold.grasp {
             // Small grasp offsets (±1.5 cm), as a person never grasps exactly the corner. The grasped vertex is
             // found by its pattern point, so a keypoint moved by an earlier fold is grasped where it now lies.
-            let p = [p[0] + rng.random_range(-0.015..0.015), p[1] + rng.random_range(-0.015..0.015)];
+            let p = [
+                p[0] + rng.random_range(-0.015..0.015),
+                p[1] + rng.random_range(-0.015..0.015),
+            ];
             let vi = vertex_near_pattern(s, p);
             let w = s.cloth.x[vi];
             s.grasp(hand, w);

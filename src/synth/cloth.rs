@@ -28,7 +28,10 @@ pub struct ClothParams {
     pub density: f32,
     /// Stretch compliance (m/N); 0 = inextensible as far as one pass per substep allows.
     pub stretch_compliance: f32,
-    /// Bending compliance (m/N) of the cross-edge constraints.
+    /// Bending compliance (m/N) of the cross-edge constraints. The solver floors `α/h²` at four times the mean
+    /// inverse mass: stiffer cross-edge bending coupled with inextensible stretch limit-cycles under one
+    /// Gauss–Seidel pass per substep (measured: a hanging shirt jitters at ≈3 m/s with α = 0.01, h = 1/480 s,
+    /// 0.2 kg/m², and is still with α = 0.1).
     pub bend_compliance: f32,
     /// Velocity damping rate (1/s).
     pub damping: f32,
@@ -52,7 +55,7 @@ impl Default for ClothParams {
             gravity: -9.81,
             density: 0.2,
             stretch_compliance: 0.0,
-            bend_compliance: 2e-5,
+            bend_compliance: 0.2,
             damping: 0.3,
             thickness: 0.012,
             friction_static: 0.7,
@@ -114,6 +117,10 @@ pub struct Cloth {
     bend: Vec<(u32, u32, f32)>,
     /// Canonical positions for the self-collision rest-distance filter.
     canonical: Vec<[f32; 3]>,
+    /// Rest positions (flat pattern) for the same filter between vertices of one panel.
+    rest: Vec<[f32; 3]>,
+    /// Panel bit mask per vertex (1 = front, 2 = back, 3 = on a seam).
+    panel_mask: Vec<u8>,
     /// Cached self-collision candidate pairs with their minimum distance.
     pairs: Vec<(u32, u32, f32)>,
     /// Hands (left, right).
@@ -122,6 +129,9 @@ pub struct Cloth {
     pub time: f32,
     prev: Vec<[f32; 3]>,
     hash: SpatialHash,
+    mean_inv_mass: f32,
+    /// Grasp radius: the mesh's mean rest edge length × 1.25, at least 2.5 cm.
+    grasp_radius: f32,
 }
 
 impl Cloth {
@@ -142,7 +152,7 @@ impl Cloth {
                 mass[i as usize] += a * params.density / 3.0;
             }
         }
-        let inv_mass = mass
+        let inv_mass: Vec<f32> = mass
             .iter()
             .map(|&m| if m > 0.0 { 1.0 / m } else { 0.0 })
             .collect();
@@ -168,7 +178,16 @@ impl Cloth {
                 bend.push((a, b, geom::dist(rest[a as usize], rest[b as usize])));
             }
         }
+        let mut panel_mask = vec![0u8; n];
+        for (f, &p) in garment.faces.iter().zip(&garment.face_panel) {
+            for &i in f {
+                panel_mask[i as usize] |= 1 << p.min(1);
+            }
+        }
+        let mean_inv_mass = inv_mass.iter().sum::<f32>() / n.max(1) as f32;
         Cloth {
+            mean_inv_mass,
+            grasp_radius: (1.25 * garment.edge_length).max(0.025),
             hash: SpatialHash::new(n),
             v: vec![[0.0; 3]; n],
             prev: x0.clone(),
@@ -177,6 +196,8 @@ impl Cloth {
             stretch,
             bend,
             canonical: garment.canonical.clone(),
+            rest: garment.rest.clone(),
+            panel_mask,
             pairs: Vec::new(),
             hands: [None, None],
             time: 0.0,
@@ -206,7 +227,8 @@ impl Cloth {
         (max, sum / self.stretch.len().max(1) as f32)
     }
 
-    /// Pins the up-to-8 vertices nearest `point` within 2.5 cm (at least the nearest one) to `hand` (0 = left,
+    /// Pins the up-to-8 vertices nearest `point` within the grasp radius (2.5 cm, or 1.25 mean edge lengths on
+    /// coarse meshes; at least the nearest vertex) to `hand` (0 = left,
     /// 1 = right), replacing any grasp that hand had. Returns the pinned ids.
     pub fn grasp(&mut self, hand: usize, point: [f32; 3]) -> Vec<u32> {
         self.release(hand);
@@ -221,7 +243,7 @@ impl Cloth {
         let ids: Vec<u32> = d
             .iter()
             .enumerate()
-            .take_while(|(k, (dd, _))| *k == 0 || (*k < 8 && *dd <= 0.025))
+            .take_while(|(k, (dd, _))| *k == 0 || (*k < 8 && *dd <= self.grasp_radius))
             .map(|(_, &(_, i))| i)
             .collect();
         let offsets = ids
@@ -324,7 +346,7 @@ impl Cloth {
             for &(a, b, l) in &self.stretch {
                 project_distance(&mut self.x, &w_all, a as usize, b as usize, l, alpha_s);
             }
-            let alpha_b = p.bend_compliance / (h * h);
+            let alpha_b = (p.bend_compliance / (h * h)).max(4.0 * self.mean_inv_mass);
             for &(a, b, l) in &self.bend {
                 project_distance(&mut self.x, &w_all, a as usize, b as usize, l, alpha_b);
             }
@@ -370,7 +392,8 @@ impl Cloth {
 
     /// Gathers particle pairs that may come within `thickness` during this frame (within `thickness + travel`
     /// now), with their minimum distance `min(thickness, canonical distance)`: pairs that are close in the
-    /// canonical shape (mesh neighbours, the two sides at a seam) are not pushed apart further than there.
+    /// canonical shape (mesh neighbours, the two sides at a seam) or, within a panel, in the flat pattern are not
+    /// pushed apart further than there.
     fn collect_pairs(&mut self, travel: f32) {
         let t = self.params.thickness;
         let r = t + travel;
@@ -384,7 +407,13 @@ impl Cloth {
                 if j as usize <= i {
                     continue;
                 }
-                let rest = geom::dist(self.canonical[i], self.canonical[j as usize]);
+                let j_ = j as usize;
+                let mut rest = geom::dist(self.canonical[i], self.canonical[j_]);
+                // Within one panel (or with a seam vertex) the flat pattern is the true rest distance; across
+                // the two layers it is not (the copies coincide there), so only the canonical one counts.
+                if self.panel_mask[i] & self.panel_mask[j_] != 0 {
+                    rest = rest.min(geom::dist(self.rest[i], self.rest[j_]));
+                }
                 let min_d = t.min(rest);
                 if min_d > 1e-4 {
                     self.pairs.push((i as u32, j, min_d));

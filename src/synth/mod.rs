@@ -237,7 +237,7 @@ pub fn generate_video(
 pub fn simulate(cfg: &GenConfig, garment: &Garment, rng: &mut ChaCha8Rng) -> Vec<SimFrame> {
     let mut params = cfg.cloth.clone();
     // Stiffness varies per video, standing in for VR-Garment's randomised `maxBending`.
-    params.bend_compliance *= 10f32.powf(rng.random_range(-0.5..0.5));
+    params.bend_compliance *= 10f32.powf(rng.random_range(-0.3..0.7));
     // Collision thickness ≈ 0.5–0.8 edge lengths: thinner lets particles slip between layers, thicker fights
     // the stretch constraints.
     let e = garment.edge_length.max(1e-3);

@@ -56,6 +56,16 @@ impl<'g> Session<'g> {
         self.record();
     }
 
+    /// Recording time left (s); unbounded before recording starts.
+    pub fn remaining_time(&self) -> f32 {
+        if !self.recording {
+            return f32::INFINITY;
+        }
+        let frames_left = self.max_frames.saturating_sub(self.frames.len()) as f32;
+        let steps_left = frames_left * self.every as f32 - (self.steps % self.every) as f32;
+        steps_left * self.cloth.params.dt
+    }
+
     /// Whether all frames are recorded.
     pub fn done(&self) -> bool {
         self.recording && self.frames.len() >= self.max_frames
@@ -459,7 +469,8 @@ pub fn run_folding(s: &mut Session, rng: &mut ChaCha8Rng, duration: f32) {
     s.finish();
 }
 
-/// The flattening script: drop crumpled (unrecorded), then record a two-handed lift-and-lay and pick-and-place
+/// The flattening script: drop, then crumple by lifting and lowering a random point twice (unrecorded), then
+/// record a two-handed lift-and-lay and pick-and-place
 /// corrections until the covered area reaches 90 % of the flat area or the recording ends.
 pub fn run_flattening(s: &mut Session, rng: &mut ChaCha8Rng, duration: f32) {
     let table = s.cloth.params.table_y;
@@ -467,41 +478,69 @@ pub fn run_flattening(s: &mut Session, rng: &mut ChaCha8Rng, duration: f32) {
     s.cloth.params.gravity = -3.0;
     s.run(1.2);
     s.cloth.params.gravity = -9.81;
-    let top = {
-        let x = &s.cloth.x;
-        let ymax = x.iter().map(|p| p[1]).fold(f32::MIN, f32::max);
-        let cands: Vec<usize> = (0..x.len()).filter(|&i| x[i][1] > ymax - 0.03).collect();
-        cands[rng.random_range(0..cands.len())]
-    };
-    let p = s.cloth.x[top];
-    s.grasp(0, p);
-    let lift_to = [
-        p[0] + rng.random_range(-0.1..0.1),
-        table + rng.random_range(0.4..0.6),
-        p[2] + rng.random_range(-0.1..0.1),
-    ];
-    s.move_hands(&[(0, lift_to)], 1.0, 0.0);
-    s.run(0.4);
-    s.release_all();
-    s.run(1.2);
+    // Twice: grasp a random top-layer vertex, lift it until the garment hangs, then lower the hand onto the
+    // table along a small circle, so the garment piles up under it, and release.
+    for _ in 0..2 {
+        let top = {
+            let x = &s.cloth.x;
+            let ymax = x.iter().map(|p| p[1]).fold(f32::MIN, f32::max);
+            let cands: Vec<usize> = (0..x.len()).filter(|&i| x[i][1] > ymax - 0.03).collect();
+            cands[rng.random_range(0..cands.len())]
+        };
+        let p = s.cloth.x[top];
+        s.grasp(0, p);
+        let high = table + s.garment.keypoints.length.max(0.3) + rng.random_range(0.05..0.2);
+        let lift_to = [
+            p[0] + rng.random_range(-0.1..0.1),
+            high,
+            p[2] + rng.random_range(-0.1..0.1),
+        ];
+        s.move_hands(&[(0, lift_to)], 1.0, 0.0);
+        s.run(0.3);
+        let r = rng.random_range(0.03..0.08);
+        let phase: f32 = rng.random_range(0.0..std::f32::consts::TAU);
+        for k in 1..=6 {
+            let a = phase + k as f32 * std::f32::consts::FRAC_PI_3;
+            let y = high + (table + 0.04 - high) * k as f32 / 6.0;
+            s.move_hands(
+                &[(0, [lift_to[0] + r * a.cos(), y, lift_to[2] + r * a.sin()])],
+                0.12,
+                0.0,
+            );
+        }
+        s.release_all();
+        s.run(0.6);
+    }
     s.start_recording();
-    let scale = (duration / 6.5).clamp(0.6, 1.5);
+    let scale = (duration / 8.0).clamp(0.6, 1.2);
     s.run(0.4 * scale);
-    let mut first = true;
+    // Two-handed lift-and-lay, by the top corners and then the hem corners in turn, while much is still folded
+    // (coverage < 75 %); single-handed pick-and-place corrections once most of it is flat.
+    let mut action = 0;
     while !s.done() {
         let cov = covered_area(&s.cloth.x, &s.garment.faces) / s.garment.flat_area;
         if cov > 0.9 {
             break;
         }
-        if first {
-            lift_and_lay(s, rng, scale);
-            first = false;
-        } else {
+        // Start only actions that end (garment released and settled) before the recording does.
+        let left = s.remaining_time();
+        if (action == 0 || cov < 0.75) && left >= LIFT_AND_LAY_S * scale {
+            let kp = &s.garment.keypoints;
+            let pair = if action % 2 == 0 { kp.top } else { kp.hem };
+            lift_and_lay(s, rng, scale, pair);
+        } else if left >= PICK_AND_PLACE_S * scale {
             pick_and_place(s, rng, scale);
+        } else {
+            break;
         }
+        action += 1;
     }
     s.finish();
 }
+
+/// Duration of [`lift_and_lay`] and [`pick_and_place`] at time scale 1 (s).
+const LIFT_AND_LAY_S: f32 = 1.2 + 0.3 + 1.5 + 0.5;
+const PICK_AND_PLACE_S: f32 = 0.9 + 0.4;
 
 /// The vertex whose pattern point is nearest `p`, preferring the highest one among near ties (the visible layer).
 fn vertex_near_pattern(s: &Session, p: [f32; 2]) -> usize {
@@ -517,15 +556,16 @@ fn vertex_near_pattern(s: &Session, p: [f32; 2]) -> usize {
         .unwrap_or(best)
 }
 
-fn lift_and_lay(s: &mut Session, rng: &mut ChaCha8Rng, scale: f32) {
+/// Two hands grasp the pattern points `pair`, lift the garment until it hangs, and lay it down while moving
+/// one garment length, so it drapes flat behind the hands.
+fn lift_and_lay(s: &mut Session, rng: &mut ChaCha8Rng, scale: f32, pair: [[f32; 2]; 2]) {
     let table = s.cloth.params.table_y;
     let kp = s.garment.keypoints.clone();
     let ids = [
-        vertex_near_pattern(s, kp.top[0]),
-        vertex_near_pattern(s, kp.top[1]),
+        vertex_near_pattern(s, pair[0]),
+        vertex_near_pattern(s, pair[1]),
     ];
-    let sep =
-        ((kp.top[1][0] - kp.top[0][0]).powi(2) + (kp.top[1][1] - kp.top[0][1]).powi(2)).sqrt();
+    let sep = ((pair[1][0] - pair[0][0]).powi(2) + (pair[1][1] - pair[0][1]).powi(2)).sqrt();
     let bb = geom::aabb(&s.cloth.x).unwrap_or([[0.0; 3]; 2]);
     let c = [0.5 * (bb[0][0] + bb[1][0]), 0.5 * (bb[0][2] + bb[1][2])];
     let ang: f32 = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
@@ -535,7 +575,8 @@ fn lift_and_lay(s: &mut Session, rng: &mut ChaCha8Rng, scale: f32) {
         let p = s.cloth.x[i];
         s.grasp(hand, p);
     }
-    let height = table + kp.length + rng.random_range(0.1..0.2);
+    let height = table + kp.length + rng.random_range(0.06..0.12);
+    // The hands travel one garment length while lowering, so the hanging garment is laid out behind them.
     let half = 0.5 * kp.length;
     let at = |along: f32, side: f32, y: f32| {
         [
@@ -554,7 +595,7 @@ fn lift_and_lay(s: &mut Session, rng: &mut ChaCha8Rng, scale: f32) {
         (0, at(half, -0.5 * sep, table + 0.03)),
         (1, at(half, 0.5 * sep, table + 0.03)),
     ];
-    s.move_hands(&down, 1.2 * scale, 0.0);
+    s.move_hands(&down, 1.5 * scale, 0.0);
     s.release_all();
     s.run(0.5 * scale);
 }

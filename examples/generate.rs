@@ -121,6 +121,8 @@ fn main() -> Result<()> {
     // Generate in parallel in chunks of the pool size (bounded memory), write each chunk in video order.
     let chunk = rayon::current_num_threads().max(1) as u32;
     let mut sim_frames = 0usize;
+    let mut total = synth::Timings::default();
+    let mut verts = 0usize;
     for c0 in (0..args.videos).step_by(chunk as usize) {
         let ids: Vec<u32> = (c0..(c0 + chunk).min(args.videos)).collect();
         let videos: Vec<_> = ids
@@ -134,6 +136,10 @@ fn main() -> Result<()> {
             .collect::<std::result::Result<_, _>>()?;
         for video in &videos {
             sim_frames += video.frames.len();
+            total.simulated_s += video.timings.simulated_s;
+            total.simulate_wall_s += video.timings.simulate_wall_s;
+            total.render_wall_s += video.timings.render_wall_s;
+            verts += video.garment.num_verts();
             if let Some(dir) = &args.preview {
                 let path = dir.join(format!(
                     "{}_{}_{:06}.png",
@@ -160,6 +166,16 @@ fn main() -> Result<()> {
         secs,
         sim_frames as f64 / secs,
         rayon::current_num_threads()
+    );
+    println!(
+        "per core: {:.2} simulated s per wall s ({:.0} vertices mean), {:.1} frames rendered per s (4 views, {}×{}), \
+         {:.2} s per video",
+        total.simulated_s / total.simulate_wall_s,
+        verts as f64 / args.videos.max(1) as f64,
+        sim_frames as f64 / total.render_wall_s,
+        args.width,
+        args.height,
+        (total.simulate_wall_s + total.render_wall_s) / args.videos.max(1) as f64
     );
     Ok(())
 }

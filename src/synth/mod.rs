@@ -183,9 +183,22 @@ pub struct SynthFrame {
     pub cloud: PointCloud,
 }
 
+/// Wall-clock cost of one video.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Timings {
+    /// Simulated time, including the unrecorded set-up (s).
+    pub simulated_s: f64,
+    /// Wall time spent simulating (s).
+    pub simulate_wall_s: f64,
+    /// Wall time spent rendering the four views of every frame (s).
+    pub render_wall_s: f64,
+}
+
 /// One generated video.
 #[derive(Debug, Clone)]
 pub struct SynthVideo {
+    /// Where the time went.
+    pub timings: Timings,
     /// Video index (the `video_id`).
     pub video: u32,
     /// Instance id of its garment.
@@ -229,12 +242,28 @@ pub fn generate_video(
             &owned
         }
     };
-    let frames = simulate(cfg, garment, &mut rng);
-    render_video(cfg, video, garment, frames, &mut rng)
+    let t0 = std::time::Instant::now();
+    let (frames, simulated_s) = simulate_timed(cfg, garment, &mut rng);
+    let t1 = std::time::Instant::now();
+    let mut v = render_video(cfg, video, garment, frames, &mut rng)?;
+    v.timings = Timings {
+        simulated_s,
+        simulate_wall_s: (t1 - t0).as_secs_f64(),
+        render_wall_s: t1.elapsed().as_secs_f64(),
+    };
+    Ok(v)
 }
 
 /// Runs the task's script on `garment` and returns the recorded frames.
 pub fn simulate(cfg: &GenConfig, garment: &Garment, rng: &mut ChaCha8Rng) -> Vec<SimFrame> {
+    simulate_timed(cfg, garment, rng).0
+}
+
+fn simulate_timed(
+    cfg: &GenConfig,
+    garment: &Garment,
+    rng: &mut ChaCha8Rng,
+) -> (Vec<SimFrame>, f64) {
     let mut params = cfg.cloth.clone();
     // Stiffness varies per video, standing in for VR-Garment's randomised `maxBending`.
     params.bend_compliance *= 10f32.powf(rng.random_range(-0.3..0.7));
@@ -257,7 +286,8 @@ pub fn simulate(cfg: &GenConfig, garment: &Garment, rng: &mut ChaCha8Rng) -> Vec
         Task::Folding => script::run_folding(&mut s, rng, duration),
         Task::Flattening => script::run_flattening(&mut s, rng, duration),
     }
-    s.frames
+    let simulated = s.cloth.time as f64;
+    (s.frames, simulated)
 }
 
 /// The four cameras of a video: looking at `centre`, 90° apart in yaw from a random start.
@@ -317,6 +347,7 @@ pub fn render_video(
         out.push(SynthFrame { index, sim, cloud });
     }
     Ok(SynthVideo {
+        timings: Timings::default(),
         video,
         instance: video,
         garment: garment.clone(),

@@ -49,7 +49,6 @@ fn load_obj(reader: &mut impl BufRead, path: &Path) -> Result<TriMesh> {
         single_index: false,
         ignore_points: true,
         ignore_lines: true,
-        ..Default::default()
     };
     // Materials are irrelevant here; a missing .mtl must not fail the load.
     let (models, _materials) =
@@ -59,10 +58,8 @@ fn load_obj(reader: &mut impl BufRead, path: &Path) -> Result<TriMesh> {
     for m in models {
         let base = mesh.verts.len() as u32;
         let pos = &m.mesh.positions;
-        mesh.verts.extend(
-            pos.chunks_exact(3)
-                .map(|c| [c[0] as f32, c[1] as f32, c[2] as f32]),
-        );
+        mesh.verts
+            .extend(pos.chunks_exact(3).map(|c| [c[0], c[1], c[2]]));
         let nv = (pos.len() / 3) as u32;
         for t in m.mesh.indices.chunks_exact(3) {
             if t.iter().any(|&i| i >= nv) {

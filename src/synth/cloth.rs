@@ -12,6 +12,9 @@
 //! Stability by construction: velocities are clamped to `0.2 · thickness / h` per substep (no tunnelling, no
 //! explosion), constraints are projected with finite weights only, and every update is finite for finite input.
 
+// Index loops over parallel arrays (positions, velocities, weights) read more plainly than zipped iterators.
+#![allow(clippy::needless_range_loop)]
+
 use crate::geom;
 use crate::synth::garment::Garment;
 

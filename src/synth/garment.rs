@@ -265,8 +265,7 @@ impl Pattern {
         use Seg::*;
         // Right half from the bottom centre, then mirrored; each entry is (point, tag of the segment leaving it).
         let mut right: Vec<([f32; 2], Seg)> = Vec::new();
-        let kp;
-        match *self {
+        let kp = match *self {
             Pattern::Shirt {
                 body_half_width: bw,
                 hem_half_width: hw,
@@ -294,13 +293,13 @@ impl Pattern {
                 right.push((s, Seam));
                 push_arc(&mut right, [nw, l], [0.0, l - nd], Open);
                 let cuff = [(c1[0] + c2[0]) * 0.5, (c1[1] + c2[1]) * 0.5];
-                kp = Keypoints {
+                Keypoints {
                     hem: [[-hw, 0.0], [hw, 0.0]],
                     top: [[-s[0], s[1]], s],
                     cuffs: Some([[-cuff[0], cuff[1]], cuff]),
                     body_half_width: bw,
                     length: l,
-                };
+                }
             }
             Pattern::Top {
                 body_half_width: bw,
@@ -333,13 +332,13 @@ impl Pattern {
                 }
                 right.push((strap, Seam));
                 push_arc(&mut right, [nw, l], [0.0, l - nd], Open);
-                kp = Keypoints {
+                Keypoints {
                     hem: [[-hw, 0.0], [hw, 0.0]],
                     top: [[-strap[0], strap[1]], strap],
                     cuffs: None,
                     body_half_width: bw,
                     length: l,
-                };
+                }
             }
             Pattern::Pants {
                 waist_half_width: ww,
@@ -355,13 +354,13 @@ impl Pattern {
                 right.push(([ww + sp, 0.0], Seam));
                 right.push(([ww, l], Open));
                 right.push(([0.0, l], Open));
-                kp = Keypoints {
+                Keypoints {
                     hem: [[-(ww + sp), 0.0], [ww + sp, 0.0]],
                     top: [[-ww, l], [ww, l]],
                     cuffs: None,
                     body_half_width: ww + sp,
                     length: l,
-                };
+                }
             }
             Pattern::Skirt {
                 waist_half_width: ww,
@@ -373,15 +372,15 @@ impl Pattern {
                 right.push(([hw, 0.0], Seam));
                 right.push(([ww, l], Open));
                 right.push(([0.0, l], Open));
-                kp = Keypoints {
+                Keypoints {
                     hem: [[-hw, 0.0], [hw, 0.0]],
                     top: [[-ww, l], [ww, l]],
                     cuffs: None,
                     body_half_width: (hw + ww) * 0.5,
                     length: l,
-                };
+                }
             }
-        }
+        };
         // Mirror: the left half is the right half reversed with u negated. The segment that leaves a mirrored
         // point is the mirror of the segment that arrives at the original one.
         let n = right.len();
@@ -413,13 +412,12 @@ fn push_arc(out: &mut Vec<([f32; 2], Seg)>, from: [f32; 2], to_centre: [f32; 2],
     out.push((to_centre, tag));
 }
 
+/// 2D vertices (outline first), whether each is on a seam, and CCW triangles.
+type Triangulated = (Vec<[f64; 2]>, Vec<bool>, Vec<[u32; 3]>);
+
 /// Triangulates the polygon `pts` (CCW) at edge length `h`. Returns 2D vertices (boundary first), whether each
 /// is on a seam, and CCW triangles.
-fn triangulate(
-    pts: &[[f64; 2]],
-    tags: &[Seg],
-    h: f64,
-) -> Result<(Vec<[f64; 2]>, Vec<bool>, Vec<[u32; 3]>)> {
+fn triangulate(pts: &[[f64; 2]], tags: &[Seg], h: f64) -> Result<Triangulated> {
     let n = pts.len();
     let mut bp: Vec<[f64; 2]> = Vec::new();
     let mut btag: Vec<Seg> = Vec::new();

@@ -126,7 +126,11 @@ impl GenConfig {
             )));
         }
         let steps = 1.0 / (self.fps * self.cloth.dt);
-        if !(self.fps > 0.0) || (steps - steps.round()).abs() > 1e-3 || steps.round() < 1.0 {
+        if self.fps.is_nan()
+            || self.fps <= 0.0
+            || (steps - steps.round()).abs() > 1e-3
+            || steps.round() < 1.0
+        {
             return Err(Error::invalid(format!(
                 "fps {} must divide the simulation rate {} Hz",
                 self.fps,
@@ -144,7 +148,7 @@ impl GenConfig {
                 "camera size and points per view must be positive (≤ 8192 px)",
             ));
         }
-        if !(c.depth_noise >= 0.0) {
+        if c.depth_noise.is_nan() || c.depth_noise < 0.0 {
             return Err(Error::invalid("depth noise must be ≥ 0"));
         }
         Ok(())

@@ -272,7 +272,10 @@ pub fn flat_layout(
     let yaw: f32 = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
     let amp: f32 = rng.random_range(0.005..0.02);
     let (k1, k2): (f32, f32) = (rng.random_range(6.0..14.0), rng.random_range(6.0..14.0));
-    let (ph1, ph2): (f32, f32) = (rng.random_range(0.0..6.28), rng.random_range(0.0..6.28));
+    let (ph1, ph2): (f32, f32) = (
+        rng.random_range(0.0..std::f32::consts::TAU),
+        rng.random_range(0.0..std::f32::consts::TAU),
+    );
     let ymid = 0.5 * g.keypoints.length;
     let base = table_y + 0.5 * thickness + 0.6 * thickness + 0.03;
     let (c, s) = (yaw.cos(), yaw.sin());

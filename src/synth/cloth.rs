@@ -538,7 +538,8 @@ impl SpatialHash {
         }
     }
 
-    /// Indices of particles within `r` of `p` (r ≤ spacing).
+    /// Indices of particles within `r` of `p` (r ≤ spacing), sorted, without duplicates (two of the 27 cells
+    /// can share a hash slot).
     fn query(&self, x: &[[f32; 3]], p: [f32; 3], r: f32, out: &mut Vec<u32>) {
         let c = self.cell(p);
         let r2 = r * r;
@@ -548,12 +549,14 @@ impl SpatialHash {
                     let s = self.slot([c[0] + dx, c[1] + dy, c[2] + dz]);
                     for &j in &self.entries[self.start[s] as usize..self.start[s + 1] as usize] {
                         let d = geom::sub(x[j as usize], p);
-                        if geom::dot(d, d) <= r2 && !out.contains(&j) {
+                        if geom::dot(d, d) <= r2 {
                             out.push(j);
                         }
                     }
                 }
             }
         }
+        out.sort_unstable();
+        out.dedup();
     }
 }

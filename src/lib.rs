@@ -7,7 +7,9 @@
 pub mod data;
 pub mod error;
 pub mod geom;
+pub mod hub;
 pub mod metrics;
 pub mod synth;
+pub mod track;
 
 pub use error::{Error, Result};

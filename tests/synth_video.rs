@@ -52,7 +52,7 @@ fn check_grips(video: &SynthVideo) -> usize {
 }
 
 #[test]
-fn folding_shrinks_every_category_and_flattening_grows_all_but_tops() {
+fn folding_shrinks_and_flattening_grows_the_covered_area_for_every_category() {
     let mut results = Vec::new();
     for cat in Category::ALL {
         let fold = generate_video(&cfg(cat, Task::Folding, 1, 40), 0, None).unwrap();
@@ -100,9 +100,6 @@ fn folding_shrinks_every_category_and_flattening_grows_all_but_tops() {
         }
     }
     for (cat, b0, b1) in results {
-        if cat == Category::Top {
-            continue; // known weak: see `flattening_a_top_covers_more_at_the_end` (ignored)
-        }
         assert!(b1 > 1.1 * b0, "{cat:?} flattening: covered {b0} → {b1}");
     }
 }
@@ -197,16 +194,4 @@ fn output_reads_back_through_the_vrfolding_reader_byte_identically_per_seed() {
             );
         }
     }
-}
-
-/// Known gap (docs/synthetic-data.md, "Limitations"): sleeveless tops hung by their close strap points lay down
-/// folded, so the flattening script can end with less coverage than its crumpled start (seed 1: 60 % → 56 %).
-#[test]
-#[ignore = "known weakness of the flattening script on tops; kept to measure improvements"]
-fn flattening_a_top_covers_more_at_the_end() {
-    let v = generate_video(&cfg(Category::Top, Task::Flattening, 1, 40), 0, None).unwrap();
-    let faces = &v.garment.faces;
-    let b0 = covered_area(&v.frames[0].sim.verts, faces);
-    let b1 = covered_area(&v.frames.last().unwrap().sim.verts, faces);
-    assert!(b1 > 1.1 * b0, "covered {b0} → {b1}");
 }

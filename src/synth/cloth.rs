@@ -243,11 +243,22 @@ impl Cloth {
             .map(|(i, &p)| (geom::dist(p, point), i as u32))
             .collect();
         d.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        // The pinch takes the nearest vertex and up to 7 more within the grasp radius that are also near it on
+        // the garment (in the flat pattern, so both layers at that spot): vertices of other folds that merely
+        // lie close in a pile are not pinched, or two hands could pull one edge apart.
+        let Some(&(_, seed)) = d.first() else {
+            return Vec::new();
+        };
+        let seed_rest = self.rest[seed as usize];
         let ids: Vec<u32> = d
             .iter()
-            .enumerate()
-            .take_while(|(k, (dd, _))| *k == 0 || (*k < 8 && *dd <= self.grasp_radius))
-            .map(|(_, &(_, i))| i)
+            .filter(|(dd, i)| {
+                *i == seed
+                    || (*dd <= self.grasp_radius
+                        && geom::dist(self.rest[*i as usize], seed_rest) <= 2.0 * self.grasp_radius)
+            })
+            .take(8)
+            .map(|&(_, i)| i)
             .collect();
         let offsets = ids
             .iter()
@@ -302,7 +313,12 @@ impl Cloth {
         let h = p.dt / p.substeps as f32;
         let vmax = 0.2 * p.thickness / h;
         if p.self_collision {
-            self.collect_pairs(vmax * p.dt);
+            // Pairs that can meet within this frame: relative travel ≤ twice the fastest particle's travel
+            // (its current speed plus one frame of gravity), at most the clamp speed's. In a slow pile this
+            // keeps the query radius near the thickness instead of 2.6 thicknesses (≈17× fewer candidates).
+            let vcur = self.v.iter().map(|v| geom::norm(*v)).fold(0.0f32, f32::max);
+            let travel = (2.0 * (vcur + p.gravity.abs() * p.dt) * p.dt).min(vmax * p.dt);
+            self.collect_pairs(travel);
         }
         let n = self.x.len();
         let pinned: Vec<bool> = {

@@ -379,13 +379,14 @@ pub fn render_cloud(
     let mut all_verts = verts.to_vec();
     let mut faces = garment.faces.clone();
     if cfg.table_points {
-        // A table patch under the garment's footprint, padded 10 cm: the table seen around the cloth.
+        // A table patch under the garment's bounding box, padded 3 cm: the table seen around the cloth, small
+        // enough that most points stay on the garment.
         let bb = geom::aabb(verts).ok_or_else(|| Error::invalid("empty garment"))?;
         let (x0, x1, z0, z1) = (
-            bb[0][0] - 0.1,
-            bb[1][0] + 0.1,
-            bb[0][2] - 0.1,
-            bb[1][2] + 0.1,
+            bb[0][0] - 0.03,
+            bb[1][0] + 0.03,
+            bb[0][2] - 0.03,
+            bb[1][2] + 0.03,
         );
         let b = all_verts.len() as u32;
         all_verts.extend_from_slice(&[

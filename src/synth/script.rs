@@ -21,6 +21,10 @@ pub struct SimFrame {
     pub hands: [Option<[f32; 3]>; 2],
 }
 
+/// Peak grip-point speed of scripted motions (m/s), well under the solver's anti-tunnelling clamp
+/// (0.2 · thickness / h ≈ 2.3 m/s at the defaults).
+pub const MAX_HAND_SPEED: f32 = 1.0;
+
 /// A cloth with a recorder: steps the simulation and keeps every `every`-th state, up to `max_frames`.
 pub struct Session<'g> {
     /// The simulated cloth.
@@ -116,7 +120,19 @@ impl<'g> Session<'g> {
     }
 
     /// Moves the given hands to their targets together over `duration` with arc `lift`, then runs the motion.
+    /// The motion is slowed down if needed so that no hand's peak speed exceeds [`MAX_HAND_SPEED`]: free
+    /// particles are speed-clamped against tunnelling, so a faster gripper would drag the cloth into a line.
     pub fn move_hands(&mut self, targets: &[(usize, [f32; 3])], duration: f32, lift: f32) {
+        let path = targets
+            .iter()
+            .filter_map(|&(h, to)| {
+                self.cloth
+                    .hand_position(h)
+                    .map(|p| geom::dist(p, to) + 2.0 * lift.abs())
+            })
+            .fold(0.0f32, f32::max);
+        // Minimum-jerk peak speed is 1.875 × path / duration.
+        let duration = duration.max(1.875 * path / MAX_HAND_SPEED);
         for &(h, to) in targets {
             self.cloth.move_hand(h, to, duration, lift);
         }
@@ -517,7 +533,8 @@ pub fn run_flattening(s: &mut Session, rng: &mut ChaCha8Rng, duration: f32) {
     s.start_recording();
     let scale = (duration / 8.0).clamp(0.6, 1.2);
     s.run(0.4 * scale);
-    // Two-handed lift-and-lay, by the top corners and then the hem corners in turn, while much is still folded
+    // Two-handed lift-and-lay, by the cuffs (shirts) or top corners and then the hem corners in turn, while much
+    // is still folded
     // (coverage < 75 %); single-handed pick-and-place corrections once most of it is flat.
     let mut action = 0;
     while !s.done() {
@@ -529,7 +546,13 @@ pub fn run_flattening(s: &mut Session, rng: &mut ChaCha8Rng, duration: f32) {
         let left = s.remaining_time();
         if (action == 0 || cov < 0.75) && left >= LIFT_AND_LAY_S * scale {
             let kp = &s.garment.keypoints;
-            let pair = if action % 2 == 0 { kp.top } else { kp.hem };
+            // A shirt hung by its cuffs spreads into its T shape; by the shoulders its sleeves fold under
+            // (measured coverage at the end, seeds 1–5: 0.68–0.98 by the cuffs, 0.33–0.98 by the shoulders).
+            let pair = if action % 2 == 0 {
+                kp.cuffs.unwrap_or(kp.top)
+            } else {
+                kp.hem
+            };
             lift_and_lay(s, rng, scale, pair);
         } else if left >= PICK_AND_PLACE_S * scale {
             pick_and_place(s, rng, scale);

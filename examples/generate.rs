@@ -38,7 +38,8 @@ struct Args {
     /// Master seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Output category root (a zarr group in the VR-Folding layout).
+    /// Output dataset folder; the category root `<out>/<Tshirt|Trousers|Top|Skirt>` is created inside it, as in
+    /// `vr_folding_dataset.zarr/Tshirt` (an `--out` already ending in that name is used as the root itself).
     #[arg(long)]
     out: Option<PathBuf>,
     /// Use this rest-pose mesh (metres, .obj or .ply) instead of procedural templates.
@@ -115,7 +116,18 @@ fn main() -> Result<()> {
     let start = Instant::now();
     let done = AtomicUsize::new(0);
     let mut writer = match &args.out {
-        Some(out) => Some(synth::output::open_writer(out, category)?),
+        Some(out) => {
+            let root = if out
+                .file_name()
+                .is_some_and(|n| n == category.dataset_name())
+            {
+                out.clone()
+            } else {
+                out.join(category.dataset_name())
+            };
+            println!("writing {}", root.display());
+            Some(synth::output::open_writer(&root, category)?)
+        }
         None => None,
     };
     // Generate in parallel in chunks of the pool size (bounded memory), write each chunk in video order.

@@ -55,6 +55,9 @@ struct Args {
     /// Output checkpoint folder.
     #[arg(long)]
     out: PathBuf,
+    /// A line for the model card on how the data was made (e.g. the generate commands).
+    #[arg(long)]
+    data_note: Option<String>,
     /// Test videos to measure the model card's metrics on (0 = skip).
     #[arg(long, default_value_t = 8)]
     eval_videos: usize,
@@ -164,7 +167,7 @@ fn main() -> Result<()> {
         }
     }
     let summary = (!records.is_empty()).then(|| gaptdar::metrics::Report::new(records).summary);
-    let data: Vec<String> = roots
+    let mut data: Vec<String> = roots
         .iter()
         .map(|r| {
             let attrs = serde_json::Value::Object(r.root_attrs());
@@ -178,7 +181,13 @@ fn main() -> Result<()> {
             )
         })
         .collect();
-    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    if let Some(note) = &args.data_note {
+        data.push(note.clone());
+    }
+    let command = std::env::args()
+        .map(|a| if a.contains(' ') { format!("'{a}'") } else { a })
+        .collect::<Vec<_>>()
+        .join(" ");
     let card = model_card(&CardInfo {
         model: "garmenttracking",
         preset: &args.preset,

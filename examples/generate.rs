@@ -126,7 +126,22 @@ fn main() -> Result<()> {
                 out.join(category.dataset_name())
             };
             println!("writing {}", root.display());
-            Some(synth::output::open_writer(&root, category)?)
+            let mut w = synth::output::open_writer(&root, category)?;
+            // Provenance, read back by `Dataset::root_attrs` (the train example copies it into model cards).
+            let mut attrs = serde_json::Map::new();
+            attrs.insert("generator".into(), "gaptdar-synth".into());
+            attrs.insert("gaptdar_version".into(), env!("CARGO_PKG_VERSION").into());
+            attrs.insert(
+                "command".into(),
+                std::env::args().collect::<Vec<_>>().join(" ").into(),
+            );
+            attrs.insert("category".into(), category.slug().into());
+            attrs.insert("task".into(), task.to_string().into());
+            attrs.insert("seed".into(), args.seed.into());
+            attrs.insert("videos".into(), args.videos.into());
+            attrs.insert("frames".into(), args.frames.into());
+            w.set_root_attrs(&attrs)?;
+            Some(w)
         }
         None => None,
     };

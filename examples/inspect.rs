@@ -46,8 +46,8 @@ fn inspect(root: &Path, max_frames: usize) -> gaptdar::Result<()> {
         .category()
         .map_or("unknown".to_string(), |c| format!("{c} ({})", c.slug()));
     let ids = ds.grip_interval_ids()?;
-    println!("{}", root.display());
-    println!(
+    say!("{}", root.display());
+    say!(
         "  category {cat}: {} videos, {} frames, {} instances ({} in interval)",
         ds.videos().len(),
         ds.len(),
@@ -55,9 +55,9 @@ fn inspect(root: &Path, max_frames: usize) -> gaptdar::Result<()> {
         ids.iter().filter(|&&i| i >= 0).count()
     );
     let [lo, hi] = ds.canonical_aabb();
-    println!("  canonical AABB  min {lo:?}  max {hi:?}");
+    say!("  canonical AABB  min {lo:?}  max {hi:?}");
     for split in [Split::Train, Split::Val, Split::Test] {
-        println!(
+        say!(
             "  split {split:?}: {} instances, {} frames",
             ds.split_instances(split).len(),
             ds.split_frames(split)?.len()
@@ -69,7 +69,7 @@ fn inspect(root: &Path, max_frames: usize) -> gaptdar::Result<()> {
             .iter()
             .map(|r| format!("{}..={}", &ds.keys()[r.start], &ds.keys()[r.end - 1]))
             .collect();
-        println!(
+        say!(
             "  video {}: {} frames, grip intervals [{}]",
             video.video_id,
             video.frames.len(),
@@ -77,7 +77,7 @@ fn inspect(root: &Path, max_frames: usize) -> gaptdar::Result<()> {
         );
         for i in video.frames.clone().take(max_frames) {
             let f = ds.read_frame(i)?;
-            println!(
+            say!(
                 "    {}  points {:>6} (garment {:>6})  verts {:>5}  faces {:>5}  grips L{:?} R{:?}  interval {}",
                 f.key,
                 f.points.len(),
@@ -90,7 +90,7 @@ fn inspect(root: &Path, max_frames: usize) -> gaptdar::Result<()> {
             );
         }
         if video.frames.len() > max_frames {
-            println!("    … {} more", video.frames.len() - max_frames);
+            say!("    … {} more", video.frames.len() - max_frames);
         }
     }
     Ok(())
@@ -106,3 +106,14 @@ fn main() -> ExitCode {
     }
     ExitCode::SUCCESS
 }
+
+/// `println!` that ends the program quietly when stdout is closed (`inspect … | head`).
+macro_rules! say {
+    ($($t:tt)*) => {{
+        use std::io::Write;
+        if writeln!(std::io::stdout().lock(), $($t)*).is_err() {
+            std::process::exit(0);
+        }
+    }};
+}
+use say;

@@ -14,5 +14,6 @@ pub mod nn;
 pub mod synth;
 pub mod track;
 pub mod train;
+pub mod viz;
 
 pub use error::{Error, Result};

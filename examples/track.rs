@@ -1,0 +1,225 @@
+//! Tracks a garment video with a checkpoint and reports the metrics, pictures and PLY files.
+//!
+//! With no arguments: generates a short synthetic Shirt folding video (fixed seed, an instance the bundled
+//! checkpoint never saw), tracks it with `checkpoints/garmenttracking-shirt`, prints a per-frame table and a
+//! summary, and writes `out/track/` (metrics.json, a PNG per frame, a contact sheet, PLY predictions).
+//!
+//! ```text
+//! cargo run --release --example track
+//! cargo run --release --example track -- --data vr_folding_dataset.zarr/Tshirt --video 000012 --noise 1
+//! ```
+
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device};
+use candle_nn::{VarBuilder, VarMap};
+use clap::Parser;
+use gaptdar::data::{Category, Dataset, Task};
+use gaptdar::models::garmenttracking::{Config, GarmentTracking, MODEL_NAME};
+use gaptdar::track::{track_video, GtCorrespondence, TrackOptions};
+use gaptdar::viz;
+use std::path::PathBuf;
+
+#[derive(Parser)]
+#[command(about = "Track a garment video with a gaptdar checkpoint")]
+struct Args {
+    /// Model: garmenttracking (gaptdar and garmentnets are not in the zoo yet).
+    #[arg(long, default_value = "garmenttracking")]
+    model: String,
+    /// Checkpoint name or folder (default: <model>-<category>).
+    #[arg(long)]
+    checkpoint: Option<String>,
+    #[arg(long, default_value = "shirt")]
+    category: String,
+    #[arg(long, default_value = "folding")]
+    task: String,
+    /// Read this VR-Folding category root instead of generating a video.
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// Video id in --data (default: the first test-split video, else the first video).
+    #[arg(long)]
+    video: Option<String>,
+    /// First-frame noise level 0–3 (GaPT-DAR Table 3).
+    #[arg(long, default_value_t = 0)]
+    noise: u32,
+    /// Fraction of frames kept (1, 1/2, 1/4, …).
+    #[arg(long, default_value_t = 1.0)]
+    frame_keep: f64,
+    /// Frames of the generated video.
+    #[arg(long, default_value_t = 24)]
+    frames: usize,
+    #[arg(long, default_value_t = 1000)]
+    seed: u64,
+    /// Score against exact correspondences instead of GarmentTracking's nearest-GT-NOCS protocol.
+    #[arg(long)]
+    exact_gt: bool,
+    #[arg(long, default_value = "out/track")]
+    out: PathBuf,
+    /// Run on the CPU even when built with CUDA.
+    #[arg(long)]
+    cpu: bool,
+}
+
+fn device(cpu: bool) -> Result<Device> {
+    if cpu {
+        return Ok(Device::Cpu);
+    }
+    Ok(Device::cuda_if_available(0)?)
+}
+
+fn main() -> Result<()> {
+    let args = Args::parse();
+    let t0 = std::time::Instant::now();
+    if args.model != MODEL_NAME {
+        bail!(
+            "model {:?} is not in the zoo yet (available: {MODEL_NAME})",
+            args.model
+        );
+    }
+    let category: Category = args.category.parse()?;
+    let task: Task = args.task.parse()?;
+    let dev = device(args.cpu)?;
+    let name = args
+        .checkpoint
+        .clone()
+        .unwrap_or_else(|| format!("{}-{}", args.model, category.slug()));
+    let ckpt = gaptdar::hub::resolve(&name)?;
+    let cfg: Config = ckpt.config(MODEL_NAME)?;
+    let varmap = VarMap::new();
+    let mut model = GarmentTracking::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev))?;
+    ckpt.load_weights(&varmap)?;
+    std::fs::create_dir_all(&args.out)?;
+
+    // The video: from --data, or generated now (a seed the training data never used).
+    let generated;
+    let ds = match &args.data {
+        Some(root) => Dataset::open(root)?,
+        None => {
+            let mut g = gaptdar::synth::GenConfig::new(category, task);
+            g.frames = args.frames;
+            g.seed = args.seed;
+            let video = gaptdar::synth::generate_video(&g, 0, None)?;
+            generated = args.out.join("data").join(category.dataset_name());
+            if generated.exists() {
+                std::fs::remove_dir_all(&generated)?;
+            }
+            let mut w = gaptdar::synth::output::open_writer(&generated, category)?;
+            gaptdar::synth::output::write_video(&mut w, &video)?;
+            w.finish()?;
+            println!(
+                "generated a {task} video of an unseen {category} ({} frames, seed {})",
+                args.frames, args.seed
+            );
+            Dataset::open(&generated)?
+        }
+    };
+    let video = match &args.video {
+        Some(id) => ds
+            .videos()
+            .iter()
+            .find(|v| &v.video_id == id)
+            .with_context(|| format!("no video {id}"))?,
+        None => ds
+            .split_videos(gaptdar::data::Split::Test)
+            .first()
+            .copied()
+            .or(ds.videos().first())
+            .context("the root holds no video")?,
+    };
+    let opts = TrackOptions {
+        num_points: cfg.num_points,
+        num_mesh_queries: cfg.num_mesh_queries,
+        voxel_size: cfg.voxel_size,
+        noise_level: args.noise,
+        frame_keep: args.frame_keep,
+        max_refine_mesh_step: usize::from(args.noise > 0),
+        gt: if args.exact_gt {
+            GtCorrespondence::Exact
+        } else {
+            GtCorrespondence::NearestNocs
+        },
+        seed: args.seed,
+        ..TrackOptions::default()
+    };
+    let run = track_video(&ds, video, &mut model, &opts)?;
+    let report = run.report();
+
+    println!(
+        "{:<28} {:>9} {:>11} {:>10}",
+        "frame", "D_nocs cm", "D_chamf cm", "D_corr cm"
+    );
+    for r in &report.records {
+        println!(
+            "{:<28} {:>9.2} {:>11.2} {:>10.2}",
+            r.key,
+            100.0 * r.d_nocs,
+            100.0 * r.d_chamf,
+            100.0 * r.d_corr
+        );
+    }
+    let s = &report.summary;
+    let acc = |k: &str| s.accuracy.get(k).copied().unwrap_or(f64::NAN);
+    println!(
+        "\n{} on {} {} ({} frames, GT: {:?}): D_nocs {:.2} cm, D_chamf {:.2} cm, D_corr {:.2} cm, A@3cm {:.2}, A@5cm {:.2}, A@10cm {:.2}, {:.1} frames/s",
+        MODEL_NAME,
+        category,
+        task,
+        s.frames,
+        run.gt,
+        s.d_nocs_cm,
+        s.d_chamf_cm,
+        s.d_corr_cm,
+        acc("A@3cm"),
+        acc("A@5cm"),
+        acc("A@10cm"),
+        run.fps()
+    );
+    let metrics = serde_json::json!({
+        "model": MODEL_NAME,
+        "checkpoint": ckpt.dir.display().to_string(),
+        "category": category.slug(),
+        "task": task.to_string(),
+        "video": run.video_id,
+        "frames": s.frames,
+        "gt": run.gt,
+        "units": {"D_nocs": "cm", "D_chamf_cm": "cm", "D_corr_cm": "cm", "A_*": "fraction of frames", "fps": "tracker steps per second"},
+        "D_nocs": s.d_nocs_cm,
+        "D_chamf_cm": s.d_chamf_cm,
+        "D_corr_cm": s.d_corr_cm,
+        "A_3cm": acc("A@3cm"),
+        "A_5cm": acc("A@5cm"),
+        "A_8cm": acc("A@8cm"),
+        "A_10cm": acc("A@10cm"),
+        "A_15cm": acc("A@15cm"),
+        "fps": run.fps(),
+        "records": report.records,
+    });
+    std::fs::write(
+        args.out.join("metrics.json"),
+        serde_json::to_string_pretty(&metrics)? + "\n",
+    )?;
+
+    // One camera for the whole video, framed on the first frame's GT.
+    let cam = viz::overview_camera(&run.frames[0].gt_mesh_points)?;
+    let mut panels = Vec::new();
+    for (i, f) in run.frames.iter().enumerate() {
+        let img = viz::frame_panels(f, &cam);
+        viz::save_png(&img, &args.out.join(format!("frame_{i:03}.png")))?;
+        let cols: Vec<[u8; 3]> = f.mesh_nocs.iter().map(|&n| viz::nocs_color(n)).collect();
+        viz::write_ply_points(
+            &args.out.join(format!("pred_{i:03}.ply")),
+            &f.prediction.mesh_points,
+            &cols,
+        )?;
+        panels.push(img);
+    }
+    viz::save_png(
+        &viz::contact_sheet(&panels, 6)?,
+        &args.out.join("contact_sheet.png"),
+    )?;
+    println!(
+        "wrote {}/{{metrics.json, frame_*.png, contact_sheet.png, pred_*.ply}} (panels: input coloured by predicted NOCS | predicted complete garment | ground truth) in {:.1} s",
+        args.out.display(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(())
+}

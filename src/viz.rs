@@ -1,0 +1,152 @@
+//! Pictures and exports of tracking results: point splats coloured by NOCS, per-frame panels (partial input,
+//! predicted complete garment, ground truth), contact sheets, and PLY point clouds.
+
+use crate::synth::render::{self, Camera, Intrinsics};
+use crate::track::TrackedFrame;
+use crate::{Error, Result};
+use image::{Rgb, RgbImage};
+use std::io::Write;
+use std::path::Path;
+
+/// Panel size in pixels.
+pub const PANEL_W: u32 = 320;
+pub const PANEL_H: u32 = 240;
+
+/// NOCS in [0,1]³ as an RGB colour (clamped).
+pub fn nocs_color(n: [f32; 3]) -> [u8; 3] {
+    n.map(|c| (c.clamp(0.0, 1.0) * 255.0).round() as u8)
+}
+
+/// A camera 1.1 m from the centre of `points`, 55° down, looking at it (+Z side), for every panel of a video.
+pub fn overview_camera(points: &[[f32; 3]]) -> Result<Camera> {
+    let finite: Vec<[f32; 3]> = points
+        .iter()
+        .copied()
+        .filter(|p| p.iter().all(|x| x.is_finite()))
+        .collect();
+    if finite.is_empty() {
+        return Err(Error::invalid("no finite points to frame"));
+    }
+    let n = finite.len() as f32;
+    let c = [0, 1, 2].map(|k| finite.iter().map(|p| p[k]).sum::<f32>() / n);
+    let pitch = 55f32.to_radians();
+    let eye = [c[0], c[1] + 1.1 * pitch.sin(), c[2] + 1.1 * pitch.cos()];
+    Ok(Camera::look_at(
+        Intrinsics::from_hfov(PANEL_W as usize, PANEL_H as usize, 55.0),
+        eye,
+        c,
+    ))
+}
+
+/// Splats `points` (2×2 pixels, z-buffered) into `img` at horizontal offset `ox`.
+pub fn splat(img: &mut RgbImage, ox: u32, cam: &Camera, points: &[[f32; 3]], colors: &[[u8; 3]]) {
+    let (w, h) = (PANEL_W as usize, PANEL_H as usize);
+    let mut z = vec![f32::INFINITY; w * h];
+    for (p, col) in points.iter().zip(colors) {
+        if !p.iter().all(|x| x.is_finite()) {
+            continue;
+        }
+        let c = cam.to_camera(*p);
+        if c[2] < render::NEAR {
+            continue;
+        }
+        let uv = cam.project(c);
+        let (u0, v0) = (uv[0].floor() as i64, uv[1].floor() as i64);
+        for (du, dv) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+            let (u, v) = (u0 + du, v0 + dv);
+            if u < 0 || v < 0 || u >= w as i64 || v >= h as i64 {
+                continue;
+            }
+            let i = v as usize * w + u as usize;
+            if c[2] < z[i] {
+                z[i] = c[2];
+                img.put_pixel(ox + u as u32, v as u32, Rgb(*col));
+            }
+        }
+    }
+}
+
+/// One frame as three panels: the partial input coloured by its predicted NOCS, the predicted complete garment
+/// (mesh query positions coloured by their NOCS), and the ground truth of the same queries.
+pub fn frame_panels(frame: &TrackedFrame, cam: &Camera) -> RgbImage {
+    let mut img = RgbImage::from_pixel(3 * PANEL_W, PANEL_H, Rgb([255, 255, 255]));
+    let pred_cols: Vec<[u8; 3]> = frame
+        .prediction
+        .nocs
+        .iter()
+        .map(|&n| nocs_color(n))
+        .collect();
+    splat(&mut img, 0, cam, &frame.input.points, &pred_cols);
+    let q_cols: Vec<[u8; 3]> = frame.mesh_nocs.iter().map(|&n| nocs_color(n)).collect();
+    splat(
+        &mut img,
+        PANEL_W,
+        cam,
+        &frame.prediction.mesh_points,
+        &q_cols,
+    );
+    splat(&mut img, 2 * PANEL_W, cam, &frame.gt_mesh_points, &q_cols);
+    for x in [PANEL_W, 2 * PANEL_W] {
+        for y in 0..PANEL_H {
+            img.put_pixel(x, y, Rgb([180, 180, 180]));
+        }
+    }
+    img
+}
+
+/// Stacks images vertically (every image as wide as the first; at most `max_rows`, evenly spaced).
+pub fn contact_sheet(images: &[RgbImage], max_rows: usize) -> Result<RgbImage> {
+    let first = images
+        .first()
+        .ok_or_else(|| Error::invalid("contact sheet of no images"))?;
+    let n = images.len();
+    let rows = max_rows.clamp(1, n);
+    let picks: Vec<usize> = (0..rows)
+        .map(|r| {
+            if rows == 1 {
+                0
+            } else {
+                r * (n - 1) / (rows - 1)
+            }
+        })
+        .collect();
+    let mut sheet = RgbImage::from_pixel(
+        first.width(),
+        first.height() * rows as u32,
+        Rgb([255, 255, 255]),
+    );
+    for (r, &i) in picks.iter().enumerate() {
+        image::imageops::replace(
+            &mut sheet,
+            &images[i],
+            0,
+            i64::from(first.height()) * r as i64,
+        );
+    }
+    Ok(sheet)
+}
+
+/// Writes a PNG, naming the path in the error.
+pub fn save_png(img: &RgbImage, path: &Path) -> Result<()> {
+    img.save(path)
+        .map_err(|e| Error::invalid(format!("writing {}: {e}", path.display())))
+}
+
+/// Writes an ASCII PLY point cloud with per-point colours.
+pub fn write_ply_points(path: &Path, points: &[[f32; 3]], colors: &[[u8; 3]]) -> Result<()> {
+    if points.len() != colors.len() {
+        return Err(Error::invalid("PLY: points and colours differ in length"));
+    }
+    let io = |e| Error::io(path, e);
+    let mut f = std::io::BufWriter::new(std::fs::File::create(path).map_err(io)?);
+    write!(
+        f,
+        "ply\nformat ascii 1.0\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n",
+        points.len()
+    )
+    .map_err(io)?;
+    for (p, c) in points.iter().zip(colors) {
+        writeln!(f, "{} {} {} {} {} {}", p[0], p[1], p[2], c[0], c[1], c[2]).map_err(io)?;
+    }
+    f.flush().map_err(io)
+}

@@ -38,32 +38,9 @@ pub fn overview_camera(points: &[[f32; 3]]) -> Result<Camera> {
     ))
 }
 
-/// Splats `points` (2×2 pixels, z-buffered) into `img` at horizontal offset `ox`.
+/// Splats `points` (2×2 pixels, z-buffered) into the panel of `img` at horizontal offset `ox`.
 pub fn splat(img: &mut RgbImage, ox: u32, cam: &Camera, points: &[[f32; 3]], colors: &[[u8; 3]]) {
-    let (w, h) = (PANEL_W as usize, PANEL_H as usize);
-    let mut z = vec![f32::INFINITY; w * h];
-    for (p, col) in points.iter().zip(colors) {
-        if !p.iter().all(|x| x.is_finite()) {
-            continue;
-        }
-        let c = cam.to_camera(*p);
-        if c[2] < render::NEAR {
-            continue;
-        }
-        let uv = cam.project(c);
-        let (u0, v0) = (uv[0].floor() as i64, uv[1].floor() as i64);
-        for (du, dv) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
-            let (u, v) = (u0 + du, v0 + dv);
-            if u < 0 || v < 0 || u >= w as i64 || v >= h as i64 {
-                continue;
-            }
-            let i = v as usize * w + u as usize;
-            if c[2] < z[i] {
-                z[i] = c[2];
-                img.put_pixel(ox + u as u32, v as u32, Rgb(*col));
-            }
-        }
-    }
+    render::splat_points(img, (ox, 0), cam, points, colors);
 }
 
 /// One frame as three panels: the partial input coloured by its predicted NOCS, the predicted complete garment

@@ -65,32 +65,21 @@ pub fn contact_sheet(video: &SynthVideo, path: &Path, max_frames: usize) -> Resu
         let f = &video.frames[fi];
         let cam = preview_camera(video, &f.sim.verts);
         let oy = r * CELL_H;
-        // Left: the partial cloud, splatted 2×2 with a z-buffer.
-        let mut zbuf = vec![f32::INFINITY; CELL_W * CELL_H];
-        for ((p, nocs), &cls) in f.cloud.points.iter().zip(&f.cloud.nocs).zip(&f.cloud.cls) {
-            let c = cam.to_camera(*p);
-            if c[2] < render::NEAR {
-                continue;
-            }
-            let uv = cam.project(c);
-            let (u0, v0) = (uv[0].floor() as isize, uv[1].floor() as isize);
-            for (du, dv) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
-                let (u, v) = (u0 + du, v0 + dv);
-                if u < 0 || v < 0 || u >= CELL_W as isize || v >= CELL_H as isize {
-                    continue;
+        // Left: the partial cloud, splatted 2×2 with a z-buffer; table points grey.
+        let colors: Vec<[u8; 3]> = f
+            .cloud
+            .nocs
+            .iter()
+            .zip(&f.cloud.cls)
+            .map(|(n, &cls)| {
+                if cls == 0 {
+                    nocs_rgb(*n, 1.0).0
+                } else {
+                    [190, 190, 190]
                 }
-                let k = v as usize * CELL_W + u as usize;
-                if c[2] < zbuf[k] {
-                    zbuf[k] = c[2];
-                    let col = if cls == 0 {
-                        nocs_rgb(*nocs, 1.0)
-                    } else {
-                        Rgb([190, 190, 190])
-                    };
-                    img.put_pixel(u as u32, (oy + v as usize) as u32, col);
-                }
-            }
-        }
+            })
+            .collect();
+        render::splat_points(&mut img, (0, oy as u32), &cam, &f.cloud.points, &colors);
         // Right: the full mesh.
         let verts = &f.sim.verts;
         let faces = &video.garment.faces;

@@ -113,6 +113,42 @@ pub struct GBuffer {
 /// Nearest depth allowed in front of a camera (m); triangles with a vertex closer than this are skipped.
 pub const NEAR: f32 = 0.05;
 
+/// Splats `points` as 2×2-pixel dots with a z-buffer into the camera-sized cell of `img` whose top-left corner
+/// is `(ox, oy)`; used by the generator's previews and by [`crate::viz`].
+pub fn splat_points(
+    img: &mut image::RgbImage,
+    (ox, oy): (u32, u32),
+    cam: &Camera,
+    points: &[[f32; 3]],
+    colors: &[[u8; 3]],
+) {
+    let (w, h) = (cam.intr.width, cam.intr.height);
+    let mut zbuf = vec![f32::INFINITY; w * h];
+    for (p, col) in points.iter().zip(colors) {
+        if !p.iter().all(|x| x.is_finite()) {
+            continue;
+        }
+        let c = cam.to_camera(*p);
+        if c[2] < NEAR {
+            continue;
+        }
+        let uv = cam.project(c);
+        let (u0, v0) = (uv[0].floor() as i64, uv[1].floor() as i64);
+        for (du, dv) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+            let (u, v) = (u0 + du, v0 + dv);
+            if u < 0 || v < 0 || u >= w as i64 || v >= h as i64 {
+                continue;
+            }
+            let k = v as usize * w + u as usize;
+            let (x, y) = (ox + u as u32, oy + v as u32);
+            if c[2] < zbuf[k] && x < img.width() && y < img.height() {
+                zbuf[k] = c[2];
+                img.put_pixel(x, y, image::Rgb(*col));
+            }
+        }
+    }
+}
+
 /// Rasterises `faces` over `verts` into a G-buffer for `cam`.
 pub fn rasterize(cam: &Camera, verts: &[[f32; 3]], faces: &[[u32; 3]]) -> GBuffer {
     let (w, h) = (cam.intr.width, cam.intr.height);

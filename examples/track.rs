@@ -82,7 +82,12 @@ fn main() -> Result<()> {
         .checkpoint
         .clone()
         .unwrap_or_else(|| format!("{}-{}", args.model, category.slug()));
-    let ckpt = gaptdar::hub::resolve(&name)?;
+    let ckpt = gaptdar::hub::resolve(&name).with_context(|| {
+        format!(
+            "no {name} checkpoint yet; train one with `cargo run --release --example train -- --model {} --preset tiny --data ROOT --out my-checkpoint` and pass `--checkpoint my-checkpoint`",
+            args.model
+        )
+    })?;
     let cfg: Config = ckpt.config(MODEL_NAME)?;
     let varmap = VarMap::new();
     let mut model = GarmentTracking::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev))?;

@@ -128,6 +128,20 @@ fn main() -> Result<()> {
         if let Some(v) = p.val_loss {
             last_val = v;
         }
+        if bar.is_hidden() && (p.step % 25 == 0 || p.val_loss.is_some()) {
+            // No terminal (a log file): one plain line now and then, with the loss terms.
+            let terms: Vec<String> = p.terms.iter().map(|(n, v)| format!("{n} {v:.4}")).collect();
+            eprintln!(
+                "step {}/{} {:.0}s loss {:.4} ({}) val {:.4} lr {:.1e}",
+                p.step,
+                p.steps,
+                p.elapsed_s,
+                p.loss,
+                terms.join(", "),
+                last_val,
+                p.lr
+            );
+        }
         bar.set_position(p.step as u64);
         bar.set_message(format!(
             "loss {:.4} val {:.4} lr {:.1e}",

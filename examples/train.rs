@@ -58,6 +58,9 @@ struct Args {
     /// A line for the model card on how the data was made (e.g. the generate commands).
     #[arg(long)]
     data_note: Option<String>,
+    /// Train without the rotation and NOCS-perturbation augmentation.
+    #[arg(long)]
+    no_augment: bool,
     /// Test videos to measure the model card's metrics on (0 = skip).
     #[arg(long, default_value_t = 8)]
     eval_videos: usize,
@@ -115,7 +118,7 @@ fn main() -> Result<()> {
         warmup_steps: args.warmup,
         val_every: args.val_every,
         val_pairs: 16,
-        augment: true,
+        augment: !args.no_augment,
         seed: args.seed,
     };
     let bar = ProgressBar::new(args.steps as u64);

@@ -81,11 +81,7 @@ pub fn d_chamfer(pred: &[[f32; 3]], gt: &[[f32; 3]]) -> Result<f64> {
     }
     let directed = |from: &[[f32; 3]], to: &[[f32; 3]]| -> Result<f64> {
         let nn = NearestNeighbors::new(to)?;
-        Ok(from
-            .iter()
-            .map(|&p| dist(p, nn.points()[nn.nearest(p).0]))
-            .sum::<f64>()
-            / from.len() as f64)
+        Ok(from.iter().map(|&p| nn.nearest(p).1).sum::<f64>() / from.len() as f64)
     };
     Ok(0.5 * (directed(pred, gt)? + directed(gt, pred)?))
 }

@@ -10,7 +10,7 @@ use kiddo::{ImmutableKdTree, SquaredEuclidean};
 /// let nn = NearestNeighbors::new(&[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]).unwrap();
 /// let (i, d) = nn.nearest([0.9, 0.1, 0.0]);
 /// assert_eq!(i, 1);
-/// assert!((d - 0.02f32.sqrt()).abs() < 1e-6);
+/// assert!((d - 0.02f64.sqrt()).abs() < 1e-6);
 /// ```
 pub struct NearestNeighbors {
     tree: ImmutableKdTree<f32, 3>,
@@ -45,14 +45,14 @@ impl NearestNeighbors {
 
     /// Index of the nearest point to `q` and the (unsquared, Euclidean) distance to it, computed in f64 from the
     /// coordinates so ties and rounding do not depend on the tree.
-    pub fn nearest(&self, q: [f32; 3]) -> (usize, f32) {
+    pub fn nearest(&self, q: [f32; 3]) -> (usize, f64) {
         let r = self
             .tree
             .query(&q)
             .nearest_one::<SquaredEuclidean<f32>>()
             .execute();
         let i = r.item as usize;
-        (i, dist(self.points[i], q) as f32)
+        (i, dist(self.points[i], q))
     }
 
     /// The indexed points.

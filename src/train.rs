@@ -261,14 +261,13 @@ pub fn train(
     let mut val_history = Vec::new();
     let mut last_loss = f32::NAN;
     let mut step = 0;
-    let validate = |step: usize| -> Result<f32> {
+    let validate = || -> Result<f32> {
         let mut sum = 0.0;
         let n = val_pairs.len().min(opts.val_pairs.max(1));
         for (i, &(r, k)) in val_pairs.iter().take(n).enumerate() {
             let b = pair_batch(&roots[r], k, sizes, opts.seed.wrapping_add(i as u64), true)?;
             sum += model.loss(&b)?.0.to_scalar::<f32>()?;
         }
-        let _ = step;
         Ok(sum / n as f32)
     };
     while step < opts.steps {
@@ -296,7 +295,7 @@ pub fn train(
         step += 1;
         let val_loss =
             if !val_pairs.is_empty() && (step % opts.val_every.max(1) == 0 || step == opts.steps) {
-                let v = validate(step)?;
+                let v = validate()?;
                 val_history.push((step, v));
                 Some(v)
             } else {
@@ -313,7 +312,7 @@ pub fn train(
         });
     }
     if val_history.last().is_none_or(|&(s, _)| s != step) && !val_pairs.is_empty() {
-        val_history.push((step, validate(step)?));
+        val_history.push((step, validate()?));
     }
     Ok(TrainReport {
         steps: step,

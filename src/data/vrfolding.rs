@@ -631,7 +631,6 @@ impl Dataset {
             .iter()
             .filter_map(|k| parse_sample_key(k).ok().map(|s| s.instance.to_string()))
             .collect();
-        v.dedup();
         v.sort();
         v.dedup();
         v

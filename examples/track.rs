@@ -107,9 +107,7 @@ fn main() -> Result<()> {
             if generated.exists() {
                 std::fs::remove_dir_all(&generated)?;
             }
-            let mut w = gaptdar::synth::output::open_writer(&generated, category)?;
-            gaptdar::synth::output::write_video(&mut w, &video)?;
-            w.finish()?;
+            gaptdar::synth::output::write_root(&generated, category, &[video])?;
             println!(
                 "generated a {task} video of an unseen {category} ({} frames, seed {})",
                 args.frames, args.seed

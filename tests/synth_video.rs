@@ -137,14 +137,10 @@ fn output_reads_back_through_the_vrfolding_reader_byte_identically_per_seed() {
     let dir = tempfile::tempdir().unwrap();
     let c = cfg(Category::Pants, Task::Folding, 3, 5);
     let write = |root: &std::path::Path| {
-        let mut w = output::open_writer(root, Category::Pants).unwrap();
         let videos: Vec<SynthVideo> = (0..2)
             .map(|v| generate_video(&c, v, None).unwrap())
             .collect();
-        for v in &videos {
-            output::write_video(&mut w, v).unwrap();
-        }
-        w.finish().unwrap();
+        output::write_root(root, Category::Pants, &videos).unwrap();
         videos
     };
     let (ra, rb) = (dir.path().join("a/Trousers"), dir.path().join("b/Trousers"));

@@ -16,9 +16,7 @@ fn generate_track_and_draw() {
     g.camera.points_per_view = 1500;
     let video = gaptdar::synth::generate_video(&g, 0, None).unwrap();
     let root = dir.path().join("Tshirt");
-    let mut w = gaptdar::synth::output::open_writer(&root, Category::Shirt).unwrap();
-    gaptdar::synth::output::write_video(&mut w, &video).unwrap();
-    w.finish().unwrap();
+    gaptdar::synth::output::write_root(&root, Category::Shirt, &[video]).unwrap();
     let ds = Dataset::open(&root).unwrap();
 
     let mut cfg = Config::tiny();

@@ -44,6 +44,16 @@ pub fn to_frames(video: &SynthVideo) -> Vec<Frame> {
         .collect()
 }
 
+/// Writes `videos` into a new category root at `root` (summary included) — a whole generated data set.
+pub fn write_root(root: &Path, category: Category, videos: &[SynthVideo]) -> Result<()> {
+    let mut w = open_writer(root, category)?;
+    for v in videos {
+        write_video(&mut w, v)?;
+    }
+    w.finish()?;
+    Ok(())
+}
+
 /// Writes every frame of `video`.
 pub fn write_video(w: &mut Writer, video: &SynthVideo) -> Result<()> {
     for f in to_frames(video) {

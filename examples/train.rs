@@ -61,6 +61,9 @@ struct Args {
     /// Train without the rotation and NOCS-perturbation augmentation.
     #[arg(long)]
     no_augment: bool,
+    /// Override the preset's attention softmax temperature.
+    #[arg(long)]
+    attention_temperature: Option<f64>,
     /// Test videos to measure the model card's metrics on (0 = skip).
     #[arg(long, default_value_t = 8)]
     eval_videos: usize,
@@ -79,6 +82,10 @@ fn main() -> Result<()> {
         "paper" => Config::paper(),
         p => bail!("unknown preset {p:?} (tiny or paper)"),
     };
+    let mut cfg = cfg;
+    if let Some(t) = args.attention_temperature {
+        cfg.attention_temperature = t;
+    }
     let roots: Vec<Dataset> = args
         .data
         .iter()

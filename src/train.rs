@@ -40,7 +40,8 @@ pub struct PairBatch {
 }
 
 impl PairBatch {
-    fn extend(&mut self, o: PairBatch) {
+    /// Appends the pairs of `o` (batch-major rows).
+    pub fn extend(&mut self, o: PairBatch) {
         self.batch_size += o.batch_size;
         self.pos1.extend(o.pos1);
         self.rgb1.extend(o.rgb1);

@@ -20,15 +20,20 @@
 use crate::nn::attention::FusionTransformer;
 use crate::nn::dense3d::{UNet3D, UNet3DConfig};
 use crate::nn::grid::{grid_index, scatter_max_volume, trilinear_sample};
+use crate::nn::ops::expand_points;
 use crate::nn::point::{MlpOrder, PointNet, SharedMlp};
 use crate::nn::resunet::{ResUNetConfig, SparseResUNet};
 use crate::nn::sparse::{VoxelReduce, Voxelization};
 use crate::track::{Observation, PoseTracker, Prediction};
 use crate::train::{PairBatch, PairSizes, Trainable};
 use crate::{Error, Result};
-use candle_core::{DType, Device, Module, Tensor};
+use candle_core::{DType, Device, Module, Tensor, D};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
+
+fn unit_temperature() -> f64 {
+    1.0
+}
 
 /// The model name stored in `config.json`.
 pub const MODEL_NAME: &str = "garmenttracking";
@@ -49,6 +54,9 @@ pub struct Config {
     pub d_model: usize,
     pub ffn_hidden: usize,
     pub dropout: f64,
+    /// Softmax temperature of the attention scores (cosine similarities): 1 in the released code.
+    #[serde(default = "unit_temperature")]
+    pub attention_temperature: f64,
     /// Fused per-point feature width.
     pub feature_dim: usize,
     /// NOCS bins per axis.
@@ -82,6 +90,7 @@ impl Config {
             d_model: 64,
             ffn_hidden: 64,
             dropout: 0.1,
+            attention_temperature: 1.0,
             feature_dim: 128,
             nocs_bins: 64,
             refiner_point: [256, 256, 1024],
@@ -111,13 +120,14 @@ impl Config {
             d_model: 32,
             ffn_hidden: 32,
             dropout: 0.0,
+            attention_temperature: 1.0,
             feature_dim: 64,
             nocs_bins: 64,
-            refiner_point: [64, 64, 256],
-            refiner_mesh: [32, 64, 256],
-            refiner_mesh_global: [128, 128, 256],
-            refiner_point_head: [256, 128],
-            refiner_mesh_head: [128, 64],
+            refiner_point: [64, 64, 128],
+            refiner_mesh: [32, 64, 128],
+            refiner_mesh_global: [64, 64, 128],
+            refiner_point_head: [128, 64],
+            refiner_mesh_head: [64, 32],
             volume_size: 16,
             volume_hidden: 64,
             unet: UNet3DConfig {
@@ -141,6 +151,12 @@ impl Config {
             return bad(format!(
                 "backbone out_channels {} must equal d_model {}",
                 self.backbone.out_channels, self.d_model
+            ));
+        }
+        if !(self.attention_temperature > 0.0 && self.attention_temperature <= 80.0) {
+            return bad(format!(
+                "attention_temperature {} must be in (0, 80]",
+                self.attention_temperature
             ));
         }
         if self.nocs_bins < 2
@@ -177,14 +193,16 @@ pub fn decode_bins(logits: &Tensor) -> Result<Tensor> {
 /// Mean cross-entropy over points × axes of logits (B, N, bins, 3) against NOCS targets (B·N rows).
 fn bin_cross_entropy(logits: &Tensor, target: &[[f32; 3]]) -> Result<Tensor> {
     let (b, n, bins, _) = logits.dims4()?;
-    let mut onehot = vec![0f32; b * n * bins * 3];
+    let mut onehot = vec![0f32; b * n * 3 * bins];
     for (i, t) in target.iter().enumerate() {
         for (a, &v) in t.iter().enumerate() {
-            onehot[(i * bins + nocs_bin(v, bins)) * 3 + a] = 1.0;
+            onehot[(i * 3 + a) * bins + nocs_bin(v, bins)] = 1.0;
         }
     }
-    let onehot = Tensor::from_vec(onehot, (b, n, bins, 3), logits.device())?;
-    let logp = candle_nn::ops::log_softmax(logits, 2)?;
+    let onehot = Tensor::from_vec(onehot, (b, n, 3, bins), logits.device())?;
+    // (B, N, bins, 3) -> (B, N, 3, bins): the softmax axis last, where candle reduces fast.
+    let logits = logits.transpose(2, 3)?.contiguous()?;
+    let logp = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
     Ok((logp.mul(&onehot)?.sum_all()?.neg()? / (b * n * 3) as f64)?)
 }
 
@@ -294,7 +312,8 @@ impl NocsPredictor {
                 cfg.dropout,
                 0,
                 vb.pp("transformer"),
-            )?,
+            )?
+            .with_temperature(cfg.attention_temperature),
             // Linear → ReLU → BN, plain last layer (GarmentTracking's MLP).
             fea_layer: SharedMlp::new(
                 &[cfg.d_model, f, f],
@@ -445,13 +464,9 @@ impl Refiner {
         // Mesh dense (B, M, mg + m1 + pg): its own global, its point feature, the point global (not detached).
         let mdense = Tensor::cat(
             &[
-                mglobal
-                    .unsqueeze(1)?
-                    .broadcast_as((b, m, mglobal.dim(1)?))?,
+                expand_points(&mglobal, m)?,
                 mpoint,
-                pglobal
-                    .unsqueeze(1)?
-                    .broadcast_as((b, m, pglobal.dim(1)?))?,
+                expand_points(&pglobal, m)?,
             ],
             2,
         )?;
@@ -459,14 +474,9 @@ impl Refiner {
         // Point refinement input (B, N, pg + p1 + mgg).
         let pdense = Tensor::cat(
             &[
-                pglobal
-                    .unsqueeze(1)?
-                    .broadcast_as((b, n, pglobal.dim(1)?))?,
+                expand_points(&pglobal, n)?,
                 ppoint,
-                mesh_global
-                    .detach()
-                    .unsqueeze(1)?
-                    .broadcast_as((b, n, mesh_global.dim(1)?))?,
+                expand_points(&mesh_global.detach(), n)?,
             ],
             2,
         )?;

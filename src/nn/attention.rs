@@ -11,6 +11,7 @@ use candle_nn::{Init, VarBuilder};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+use super::ops::{add_bias, expand_points, mean_points, mul_channels};
 use crate::{Error, Result};
 
 fn linear_w(cin: usize, cout: usize, std: f64, name: &str, vb: &VarBuilder) -> Result<Tensor> {
@@ -24,9 +25,13 @@ fn linear_w(cin: usize, cout: usize, std: f64, name: &str, vb: &VarBuilder) -> R
     )?)
 }
 
-/// `x @ wᵀ` on (B, N, C).
+/// `x @ wᵀ` on (B, N, C), as one (B·N, C) product.
 fn apply(x: &Tensor, w: &Tensor) -> Result<Tensor> {
-    Ok(x.broadcast_matmul(&w.t()?)?)
+    let (b, n, c) = x.dims3()?;
+    // (B, N, C) -> (B·N, C) -> (B, N, O)
+    Ok(x.reshape((b * n, c))?
+        .matmul(&w.t()?)?
+        .reshape((b, n, w.dim(0)?))?)
 }
 
 /// L2 normalisation along the last axis (`x / max(‖x‖, 1e-12)`, torch's `F.normalize`).
@@ -40,18 +45,16 @@ pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Resul
     let mean = x.mean_keepdim(D::Minus1)?;
     let xc = x.broadcast_sub(&mean)?;
     let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
-    Ok(xc
-        .broadcast_div(&(var + eps)?.sqrt()?)?
-        .broadcast_mul(weight)?
-        .broadcast_add(bias)?)
+    let xn = xc.broadcast_div(&(var + eps)?.sqrt()?)?;
+    add_bias(&mul_channels(&xn, weight)?, bias)
 }
 
 /// InstanceNorm1d without affine over (B, N, C): each channel normalised over the N points of its sample.
 pub fn instance_norm_points(x: &Tensor, eps: f64) -> Result<Tensor> {
-    let mean = x.mean_keepdim(1)?;
-    let xc = x.broadcast_sub(&mean)?;
-    let var = xc.sqr()?.mean_keepdim(1)?;
-    Ok(xc.broadcast_div(&(var + eps)?.sqrt()?)?)
+    let n = x.dim(1)?;
+    let xc = (x - expand_points(&mean_points(x)?, n)?)?;
+    let inv_std = (mean_points(&xc.sqr()?)? + eps)?.sqrt()?.recip()?;
+    Ok((xc * expand_points(&inv_std, n)?)?)
 }
 
 /// Dropout with its own seeded generator, so that training runs are reproducible.
@@ -98,12 +101,14 @@ impl SeededDropout {
 
 /// The offset-attention unit (`RelationUnit`): `Q = l2norm(W_q q)`, `K = l2norm(W_k k)`, `A = softmax_keys(Q Kᵀ)`,
 /// `A ← A / (1e-9 + Σ_queries A)`, `out = ReLU(W_t (q − A · W_v v))`. Weights `WQ`, `WK`, `WV`, `WT` (d, d), no bias.
+/// The scores are multiplied by a temperature before the softmax: 1 upstream (see [`Self::with_temperature`]).
 #[derive(Debug, Clone)]
 pub struct OffsetAttention {
     wq: Tensor,
     wk: Tensor,
     wv: Tensor,
     wt: Tensor,
+    temperature: f64,
 }
 
 impl OffsetAttention {
@@ -115,7 +120,15 @@ impl OffsetAttention {
             wk: linear_w(d, d, std, "WK", &vb)?,
             wv: linear_w(d, d, std, "WV", &vb)?,
             wt: linear_w(d, d, (1.0 / d as f64).sqrt(), "WT", &vb)?,
+            temperature: 1.0,
         })
+    }
+
+    /// Softmax over `temperature · cos(q, k)`. With temperature 1 (upstream) the weights of two keys differ by at
+    /// most e²; a larger one lets a query attend to the few keys nearest to it.
+    pub fn with_temperature(mut self, temperature: f64) -> Self {
+        self.temperature = temperature;
+        self
     }
 
     /// query (B, Nq, d), key and value (B, Nk, d) → (B, Nq, d).
@@ -123,11 +136,18 @@ impl OffsetAttention {
         let q = l2_normalize(&apply(query, &self.wq)?)?;
         let k = l2_normalize(&apply(key, &self.wk)?)?;
         let v = apply(value, &self.wv)?;
-        // (B, Nq, Nk): cosine similarity, temperature 1, softmax over keys
-        let a = candle_nn::ops::softmax(&q.matmul(&k.transpose(1, 2)?.contiguous()?)?, D::Minus1)?;
-        // second normalisation over the query axis
-        let a = a.broadcast_div(&(a.sum_keepdim(1)? + 1e-9)?)?;
-        let av = a.matmul(&v)?;
+        let (b, nq, nk) = (q.dim(0)?, q.dim(1)?, k.dim(1)?);
+        // (B, Nq, Nk): cosine similarities s lie in [−1, 1], so exp(τ(s − 1)) ∈ (0, 1] needs no max shift.
+        let s = q.matmul(&k.transpose(1, 2)?.contiguous()?)?;
+        let e = s.affine(self.temperature, -self.temperature)?.exp()?;
+        // Softmax over keys A = E / r with row sums r = E·1 (B, Nq, 1); the second normalisation divides column
+        // k by c_k = Σ_q A_qk = (1/r)ᵀE. So A′V = diag(1/r) E (V ⊘ (c + 1e-9)): every N² op is a product.
+        let ones = Tensor::ones((b, nk, 1), e.dtype(), e.device())?;
+        let inv_r = e.matmul(&ones)?.recip()?;
+        let c = inv_r.transpose(1, 2)?.contiguous()?.matmul(&e)?;
+        let v_scaled = v.broadcast_div(&(c.transpose(1, 2)? + 1e-9)?)?;
+        let av = e.matmul(&v_scaled)?.broadcast_mul(&inv_r)?;
+        debug_assert_eq!(av.dims(), &[b, nq, v.dim(2)?]);
         Ok(apply(&(query - av)?, &self.wt)?.relu()?)
     }
 }
@@ -164,9 +184,9 @@ impl TransNonlinear {
     }
     /// (B, N, d) → (B, N, d).
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let h = apply(x, &self.w1)?.broadcast_add(&self.b1)?.relu()?;
+        let h = add_bias(&apply(x, &self.w1)?, &self.b1)?.relu()?;
         let h = self.drop.forward_t(&h, train)?;
-        let h = apply(&h, &self.w2)?.broadcast_add(&self.b2)?;
+        let h = add_bias(&apply(&h, &self.w2)?, &self.b2)?;
         let h = self.drop.forward_t(&h, train)?;
         layer_norm(&(x + h)?, &self.ln_w, &self.ln_b, 1e-5)
     }
@@ -187,6 +207,11 @@ impl AttentionBlock {
             attn: OffsetAttention::new(d, vb.clone())?,
             ffn: TransNonlinear::new(d, hidden, p, seed, vb.pp("ffn"))?,
         })
+    }
+    /// Sets the attention's softmax temperature ([`OffsetAttention::with_temperature`]).
+    pub fn with_temperature(mut self, temperature: f64) -> Self {
+        self.attn = self.attn.with_temperature(temperature);
+        self
     }
     /// (B, Nq, d) × (B, Nk, d) → (B, Nq, d).
     pub fn forward_t(&self, q: &Tensor, k: &Tensor, v: &Tensor, train: bool) -> Result<Tensor> {
@@ -228,14 +253,14 @@ impl PositionEmbedding {
     }
     /// (B, N, cin) → (B, N, d).
     pub fn forward_t(&self, pos: &Tensor, train: bool) -> Result<Tensor> {
-        let h = apply(pos, &self.w1)?.broadcast_add(&self.b1)?;
+        let h = add_bias(&apply(pos, &self.w1)?, &self.b1)?;
         // BN1d over channels: (B, N, d) -> (B, d, N)
         let h = self
             .bn
             .forward_t(&h.transpose(1, 2)?.contiguous()?, train)?
             .relu()?;
         let h = h.transpose(1, 2)?;
-        Ok(apply(&h, &self.w2)?.broadcast_add(&self.b2)?)
+        add_bias(&apply(&h, &self.w2)?, &self.b2)
     }
 }
 
@@ -335,6 +360,12 @@ impl FusionTransformer {
             encoder: EncoderLayer::new(6, d, vb.pp("encoder"))?,
             decoder: DecoderLayer::new(3, d, hidden, p, seed.wrapping_add(1), vb.pp("decoder"))?,
         })
+    }
+    /// Sets the softmax temperature of all three attentions (1 upstream).
+    pub fn with_temperature(mut self, temperature: f64) -> Self {
+        self.self_attn = self.self_attn.with_temperature(temperature);
+        self.decoder.cross = self.decoder.cross.with_temperature(temperature);
+        self
     }
     /// Template features/positions (frame k, pos 6-D) and search features/positions (frame k+1, 3-D) → fused
     /// search features.

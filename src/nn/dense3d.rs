@@ -5,6 +5,7 @@ use candle_core::{Module, Tensor, D};
 use candle_nn::{Init, VarBuilder};
 use serde::{Deserialize, Serialize};
 
+use super::ops::channel_affine;
 use crate::{Error, Result};
 
 /// Stride-1 3D cross-correlation of `x` (B, C, D, H, W) with `w` (O, C, kd, kh, kw), zero padding `pad` on every
@@ -159,10 +160,8 @@ impl Module for GroupNorm {
         let xn = xc
             .broadcast_div(&(var + self.eps)?.sqrt()?)?
             .reshape(dims.as_slice())?;
-        let mut wshape = vec![1usize; dims.len()];
-        wshape[1] = c;
-        xn.broadcast_mul(&self.weight.reshape(wshape.as_slice())?)?
-            .broadcast_add(&self.bias.reshape(wshape.as_slice())?)
+        debug_assert_eq!(self.weight.dim(0).ok(), Some(c));
+        channel_affine(&xn, Some(&self.weight), Some(&self.bias)).map_err(candle_core::Error::wrap)
     }
 }
 
@@ -215,7 +214,7 @@ impl Module for Conv3d {
         let y = conv3d(x, &self.weight, self.pad).map_err(candle_core::Error::wrap)?;
         match &self.bias {
             None => Ok(y),
-            Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1, 1))?),
+            Some(b) => channel_affine(&y, None, Some(b)).map_err(candle_core::Error::wrap),
         }
     }
 }

@@ -9,6 +9,7 @@ pub mod attention;
 mod conv3d_cpu;
 pub mod dense3d;
 pub mod grid;
+pub mod ops;
 pub mod point;
 pub mod resunet;
 pub mod sparse;

@@ -1,10 +1,11 @@
 //! Point-set blocks: shared MLP / PointNet (3-D or 2-D input), and PointNet++ set abstraction (farthest point
 //! sampling, ball query, grouping) and feature propagation (3-NN inverse-distance interpolation).
 
-use candle_core::{ModuleT, Tensor, D};
+use candle_core::{ModuleT, Tensor};
 use candle_nn::{Init, VarBuilder};
 use rayon::prelude::*;
 
+use super::ops::{add_bias, max_points};
 use crate::{Error, Result};
 
 /// Order of BatchNorm and ReLU in a [`SharedMlp`] layer.
@@ -94,7 +95,7 @@ impl SharedMlp {
             .ok_or_else(|| Error::invalid("MLP input must have rank ≥ 1"))?;
         // (..., C) -> (P, C)
         let flat = x.reshape(((), c))?;
-        let y = flat.matmul(&w.t()?)?.broadcast_add(b)?;
+        let y = add_bias(&flat.matmul(&w.t()?)?, b)?;
         let y = match bn {
             None => y,
             Some(bn) => match self.order {
@@ -139,7 +140,7 @@ impl PointNet {
         for i in 1..self.mlp.layers.len() {
             h = self.mlp.layer_t(i, &h, train)?;
         }
-        Ok((h.max(D::Minus2)?, p1))
+        Ok((max_points(&h)?, p1))
     }
 }
 

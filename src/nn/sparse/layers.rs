@@ -6,6 +6,7 @@ use candle_nn::{Init, VarBuilder};
 use super::kmap::{Direction, KernelMap};
 use super::ops::{sparse_conv, ConvPath};
 use super::tensor::SparseTensor;
+use crate::nn::ops::add_bias;
 use crate::{Error, Result};
 
 fn conv_weight(cin: usize, cout: usize, kernel: usize, vb: &VarBuilder) -> Result<Tensor> {
@@ -124,7 +125,7 @@ impl SparseConv3d {
             self.path,
         )?;
         if let Some(b) = &self.bias {
-            y = y.broadcast_add(b)?;
+            y = add_bias(&y, b)?;
         }
         SparseTensor::new(out_set, y, ctx.clone())
     }
@@ -187,7 +188,7 @@ impl SparseConvTranspose3d {
             self.path,
         )?;
         if let Some(b) = &self.bias {
-            y = y.broadcast_add(b)?;
+            y = add_bias(&y, b)?;
         }
         SparseTensor::new(target.coord_set().clone(), y, ctx.clone())
     }

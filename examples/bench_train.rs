@@ -46,10 +46,10 @@ fn main() -> Result<()> {
         _ => Config::tiny(),
     };
     if let Some(n) = args.points {
-        cfg.num_points = n;
+        cfg.fusion.num_points = n;
     }
     if let Some(m) = args.queries {
-        cfg.num_mesh_queries = m;
+        cfg.fusion.num_mesh_queries = m;
     }
     let tmp = std::env::temp_dir().join(format!("gaptdar-bench-train-{}", std::process::id()));
     let ds = match &args.data {
@@ -89,9 +89,9 @@ fn main() -> Result<()> {
     }
     let n = args.steps.max(1) as f64;
     let opts = TrackOptions {
-        num_points: cfg.num_points,
-        num_mesh_queries: cfg.num_mesh_queries,
-        voxel_size: cfg.voxel_size,
+        num_points: cfg.fusion.num_points,
+        num_mesh_queries: cfg.fusion.num_mesh_queries,
+        voxel_size: cfg.fusion.voxel_size,
         ..Default::default()
     };
     let mut tracker = model.clone();
@@ -103,8 +103,8 @@ fn main() -> Result<()> {
     println!(
         "| {} | {} / {} | {} | {:.3} s | {:.3} s | {:.3} s | {:.3} s | {:.1} frames/s |",
         args.preset,
-        cfg.num_points,
-        cfg.num_mesh_queries,
+        cfg.fusion.num_points,
+        cfg.fusion.num_mesh_queries,
         args.batch_size,
         t_data / n,
         t_fwd / n,

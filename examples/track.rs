@@ -9,12 +9,11 @@
 //! cargo run --release --example track -- --data vr_folding_dataset.zarr/Tshirt --video 000012 --noise 1
 //! ```
 
-use anyhow::{bail, Context, Result};
-use candle_core::{DType, Device};
-use candle_nn::{VarBuilder, VarMap};
+use anyhow::{Context, Result};
+use candle_core::Device;
 use clap::Parser;
 use gaptdar::data::{Category, Dataset, Task};
-use gaptdar::models::garmenttracking::{Config, GarmentTracking, MODEL_NAME};
+use gaptdar::models::load_tracker;
 use gaptdar::track::{track_video, GtCorrespondence, TrackOptions};
 use gaptdar::viz;
 use std::path::PathBuf;
@@ -22,7 +21,7 @@ use std::path::PathBuf;
 #[derive(Parser)]
 #[command(about = "Track a garment video with a gaptdar checkpoint")]
 struct Args {
-    /// Model: garmenttracking (gaptdar and garmentnets are not in the zoo yet).
+    /// Model: garmenttracking, or nn-propagation (the non-learned baseline, no checkpoint).
     #[arg(long, default_value = "garmenttracking")]
     model: String,
     /// Checkpoint name or folder (default: <model>-<category>).
@@ -69,29 +68,20 @@ fn device(cpu: bool) -> Result<Device> {
 fn main() -> Result<()> {
     let args = Args::parse();
     let t0 = std::time::Instant::now();
-    if args.model != MODEL_NAME {
-        bail!(
-            "model {:?} is not in the zoo yet (available: {MODEL_NAME})",
-            args.model
-        );
-    }
     let category: Category = args.category.parse()?;
     let task: Task = args.task.parse()?;
     let dev = device(args.cpu)?;
-    let name = args
-        .checkpoint
-        .clone()
-        .unwrap_or_else(|| format!("{}-{}", args.model, category.slug()));
-    let ckpt = gaptdar::hub::resolve(&name).with_context(|| {
+    let name = match (&args.checkpoint, args.model.as_str()) {
+        (Some(c), _) => c.clone(),
+        (None, "nn-propagation") => "nn-propagation".into(),
+        (None, m) => format!("{m}-{}", category.slug()),
+    };
+    let mut model = load_tracker(&name, &dev).with_context(|| {
         format!(
-            "no {name} checkpoint yet; train one with `cargo run --release --example train -- --model {} --preset tiny --data ROOT --out my-checkpoint` and pass `--checkpoint my-checkpoint`",
+            "loading {name}; train a checkpoint with `cargo run --release --example train -- --model {} --preset tiny --data ROOT --out my-checkpoint` and pass `--checkpoint my-checkpoint`",
             args.model
         )
     })?;
-    let cfg: Config = ckpt.config(MODEL_NAME)?;
-    let varmap = VarMap::new();
-    let mut model = GarmentTracking::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev))?;
-    ckpt.load_weights(&varmap)?;
     std::fs::create_dir_all(&args.out)?;
 
     // The video: from --data, or generated now (a seed the training data never used).
@@ -129,9 +119,9 @@ fn main() -> Result<()> {
             .context("the root holds no video")?,
     };
     let opts = TrackOptions {
-        num_points: cfg.num_points,
-        num_mesh_queries: cfg.num_mesh_queries,
-        voxel_size: cfg.voxel_size,
+        num_points: 1000,
+        num_mesh_queries: 2000,
+        voxel_size: 0.005,
         noise_level: args.noise,
         frame_keep: args.frame_keep,
         max_refine_mesh_step: usize::from(args.noise > 0),
@@ -143,7 +133,12 @@ fn main() -> Result<()> {
         seed: args.seed,
         ..TrackOptions::default()
     };
-    let run = track_video(&ds, video, &mut model, &opts)?;
+    // The model's own sizes; the baseline tracks at the tiny presets' sizes.
+    let opts = match model.sizes() {
+        Some(s) => opts.with_sizes(s),
+        None => opts,
+    };
+    let run = track_video(&ds, video, model.as_mut(), &opts)?;
     let report = run.report();
 
     println!(
@@ -163,7 +158,7 @@ fn main() -> Result<()> {
     let acc = |k: &str| s.accuracy.get(k).copied().unwrap_or(f64::NAN);
     println!(
         "\n{} on {} {} ({} frames, GT: {:?}): D_nocs {:.2} cm, D_chamf {:.2} cm, D_corr {:.2} cm, A@3cm {:.2}, A@5cm {:.2}, A@10cm {:.2}, {:.1} frames/s",
-        MODEL_NAME,
+        model.name(),
         category,
         task,
         s.frames,
@@ -177,8 +172,8 @@ fn main() -> Result<()> {
         run.fps()
     );
     let metrics = serde_json::json!({
-        "model": MODEL_NAME,
-        "checkpoint": ckpt.dir.display().to_string(),
+        "model": model.name(),
+        "checkpoint": name,
         "category": category.slug(),
         "task": task.to_string(),
         "video": run.video_id,

@@ -64,6 +64,9 @@ struct Args {
     /// Override the preset's attention softmax temperature.
     #[arg(long)]
     attention_temperature: Option<f64>,
+    /// Override the preset's search-side nearest-previous-NOCS prior (true/false).
+    #[arg(long)]
+    search_nocs_prior: Option<bool>,
     /// Test videos to measure the model card's metrics on (0 = skip).
     #[arg(long, default_value_t = 8)]
     eval_videos: usize,
@@ -84,7 +87,10 @@ fn main() -> Result<()> {
     };
     let mut cfg = cfg;
     if let Some(t) = args.attention_temperature {
-        cfg.attention_temperature = t;
+        cfg.fusion.attention_temperature = t;
+    }
+    if let Some(p) = args.search_nocs_prior {
+        cfg.fusion.search_nocs_prior = p;
     }
     let roots: Vec<Dataset> = args
         .data
@@ -163,9 +169,9 @@ fn main() -> Result<()> {
     // Metrics on the test split (the val split, or all videos, when the roots are too small to have one).
     let mut tracker = model.clone();
     let topts = TrackOptions {
-        num_points: cfg.num_points,
-        num_mesh_queries: cfg.num_mesh_queries,
-        voxel_size: cfg.voxel_size,
+        num_points: cfg.fusion.num_points,
+        num_mesh_queries: cfg.fusion.num_mesh_queries,
+        voxel_size: cfg.fusion.voxel_size,
         gt: GtCorrespondence::NearestNocs,
         ..TrackOptions::default()
     };
@@ -224,7 +230,7 @@ fn main() -> Result<()> {
         metrics: summary.as_ref(),
         metrics_protocol: format!(
             "Tracked {videos_used} {split_used}-split video(s) from GT first-frame NOCS (noise 0), GarmentTracking's protocol (nearest GT NOCS sample), {} points, {} queries.",
-            cfg.num_points, cfg.num_mesh_queries
+            cfg.fusion.num_points, cfg.fusion.num_mesh_queries
         ),
     });
     let ck = gaptdar::hub::save(&args.out, &cfg, &varmap, &card)?;

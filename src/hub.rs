@@ -50,6 +50,19 @@ impl Checkpoint {
         self.dir.join("README.md")
     }
 
+    /// The `"model"` field of `config.json` (which model of the zoo the checkpoint is for).
+    pub fn model_name(&self) -> Result<String> {
+        let path = self.config_path();
+        let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+        let value: serde_json::Value = serde_json::from_str(&text)
+            .map_err(|e| Error::Config(format!("{}: not JSON: {e}", path.display())))?;
+        value
+            .get("model")
+            .and_then(|m| m.as_str())
+            .map(str::to_string)
+            .ok_or_else(|| Error::Config(format!("{}: no \"model\" field", path.display())))
+    }
+
     /// Parses `config.json`, checking that its `"model"` field names `model` (so a GaPT-DAR checkpoint handed
     /// to GarmentTracking is a clear error rather than a shape mismatch).
     pub fn config<T: serde::de::DeserializeOwned>(&self, model: &str) -> Result<T> {

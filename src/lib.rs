@@ -5,12 +5,12 @@
 //! dataset's zarr layout; sampling and the tracking metrics of GarmentTracking's evaluation.
 //!
 //! Load the bundled checkpoint, build a tracker and step it over a video (any model of the zoo works the same
-//! way through [`track::PoseTracker`]; `no_run` until a checkpoint is bundled — see `checkpoints/README.md`):
+//! way through [`track::PoseTracker`]). Here the video is generated; `Dataset::open` reads real VR-Folding too.
 //!
-//! ```no_run
+//! ```
 //! use candle_core::{DType, Device};
 //! use candle_nn::{VarBuilder, VarMap};
-//! use gaptdar::data::Dataset;
+//! use gaptdar::data::{Category, Dataset, Task};
 //! use gaptdar::models::garmenttracking::{Config, GarmentTracking};
 //! use gaptdar::track::{track_video, TrackOptions};
 //!
@@ -20,11 +20,19 @@
 //! let mut tracker = GarmentTracking::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
 //! ckpt.load_weights(&varmap)?;
 //!
-//! let ds = Dataset::open(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/fixtures/vrfolding/vr_folding_mini.zarr/Tshirt"))?;
+//! // A short synthetic Shirt folding video, written as a VR-Folding root.
+//! let mut gen = gaptdar::synth::GenConfig::new(Category::Shirt, Task::Folding);
+//! gen.frames = 4;
+//! gen.seed = 7;
+//! let video = gaptdar::synth::generate_video(&gen, 0, None)?;
+//! let root = std::env::temp_dir().join(format!("gaptdar-doc-{}", std::process::id()));
+//! gaptdar::synth::output::write_root(&root, Category::Shirt, &[video])?;
+//! let ds = Dataset::open(&root)?;
+//!
 //! let opts = TrackOptions {
-//!     num_points: cfg.num_points,
-//!     num_mesh_queries: cfg.num_mesh_queries,
-//!     voxel_size: cfg.voxel_size,
+//!     num_points: cfg.fusion.num_points,
+//!     num_mesh_queries: cfg.fusion.num_mesh_queries,
+//!     voxel_size: cfg.fusion.voxel_size,
 //!     ..TrackOptions::default()
 //! };
 //! let run = track_video(&ds, &ds.videos()[0], &mut tracker, &opts)?;
@@ -32,6 +40,7 @@
 //!     // frame.prediction.nocs: NOCS of the observed points; frame.prediction.mesh_points: the whole garment.
 //!     println!("{}: {} garment points, D_corr {:.1} cm", record.key, frame.prediction.mesh_points.len(), 100.0 * record.d_corr);
 //! }
+//! # std::fs::remove_dir_all(&root).map_err(|e| gaptdar::Error::io(&root, e))?;
 //! # Ok::<(), gaptdar::Error>(())
 //! ```
 

@@ -24,8 +24,9 @@
 
 use crate::data::sample::{keep_frames, sample_indices, voxel_unique, NocsNoise, SurfaceSamples};
 use crate::data::{Dataset, Frame, Video};
-use crate::geom::knn::{check_points, NearestNeighbors};
+use crate::geom::knn::{check_points, propagate, NearestNeighbors};
 use crate::metrics::{FrameRecord, Report};
+use crate::train::PairSizes;
 use crate::{Error, Result};
 use std::time::Instant;
 
@@ -90,6 +91,10 @@ pub trait PoseTracker {
     fn name(&self) -> &str;
     /// One step k → k+1.
     fn step(&mut self, obs: &Observation) -> Result<Prediction>;
+    /// The per-frame sizes the tracker needs (points, queries, voxel), where it has fixed ones.
+    fn sizes(&self) -> Option<PairSizes> {
+        None
+    }
 }
 
 /// How a step's predicted query positions are scored.
@@ -125,6 +130,19 @@ pub struct TrackOptions {
     /// Track only frames inside grip intervals, as GarmentTracking's evaluation does.
     pub grip_intervals_only: bool,
     pub seed: u64,
+}
+
+impl TrackOptions {
+    /// These options with a tracker's per-frame sizes (points, queries, voxel, presample).
+    pub fn with_sizes(self, sizes: PairSizes) -> Self {
+        TrackOptions {
+            num_presample: sizes.num_presample,
+            num_points: sizes.num_points,
+            num_mesh_queries: sizes.num_mesh_queries,
+            voxel_size: sizes.voxel_size,
+            ..self
+        }
+    }
 }
 
 impl Default for TrackOptions {
@@ -421,12 +439,7 @@ impl PoseTracker for NearestNeighborTracker {
     }
 
     fn step(&mut self, obs: &Observation) -> Result<Prediction> {
-        let spatial = NearestNeighbors::new(obs.prev_points)?;
-        let nocs: Vec<[f32; 3]> = obs
-            .points
-            .iter()
-            .map(|p| obs.prev_nocs[spatial.nearest(*p).0])
-            .collect();
+        let nocs = propagate(obs.prev_points, obs.prev_nocs, obs.points)?;
         let canonical = NearestNeighbors::new(&nocs)?;
         let mesh_points = obs
             .mesh_nocs

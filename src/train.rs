@@ -37,6 +37,13 @@ pub struct PairBatch {
     pub gt_nocs2: Vec<[f32; 3]>,
     pub gt_mesh_nocs: Vec<[f32; 3]>,
     pub gt_mesh_points: Vec<[f32; 3]>,
+    /// Per pair: frame k+1's sample key, its complete mesh as stored (task space and NOCS, *not* rotated), and
+    /// the augmentation's rotation about Y (radians, 0 without augmentation) that the points and targets above
+    /// carry — for targets that need the whole surface (GaPT-DAR's ground-truth planes, cached by key). Empty
+    /// where a batch is built by hand.
+    pub keys2: Vec<String>,
+    pub meshes2: Vec<std::sync::Arc<crate::data::Mesh>>,
+    pub y_rotations: Vec<f32>,
 }
 
 impl PairBatch {
@@ -52,6 +59,9 @@ impl PairBatch {
         self.gt_nocs2.extend(o.gt_nocs2);
         self.gt_mesh_nocs.extend(o.gt_mesh_nocs);
         self.gt_mesh_points.extend(o.gt_mesh_points);
+        self.keys2.extend(o.keys2);
+        self.meshes2.extend(o.meshes2);
+        self.y_rotations.extend(o.y_rotations);
     }
 }
 
@@ -101,6 +111,7 @@ pub fn pair_batch(
     )?;
     let gt_mesh_nocs = q.eval(&f2.mesh.nocs_verts);
     let mut gt_mesh_points = q.eval(&f2.mesh.verts);
+    let mut y_rotation = 0.0;
     let (mut pos1, mut pos2) = (s1.points, s2.points);
     let (mut nocs1, mut mesh_nocs) = (s1.gt_nocs, gt_mesh_nocs.clone());
     if augment {
@@ -109,6 +120,7 @@ pub fn pair_batch(
         pos1 = rotate_y(&pos1, angle);
         pos2 = rotate_y(&pos2, angle);
         gt_mesh_points = rotate_y(&gt_mesh_points, angle);
+        y_rotation = angle;
         let noise = NocsNoise {
             pc_scale: (0.8, 1.2),
             pc_offset_max: 0.1,
@@ -129,6 +141,9 @@ pub fn pair_batch(
         gt_nocs2: s2.gt_nocs,
         gt_mesh_nocs,
         gt_mesh_points,
+        keys2: vec![f2.key.clone()],
+        meshes2: vec![std::sync::Arc::new(f2.mesh.clone())],
+        y_rotations: vec![y_rotation],
     })
 }
 

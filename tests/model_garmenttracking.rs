@@ -19,17 +19,22 @@ fn fixture() -> Dataset {
 
 fn test_config() -> Config {
     let mut c = Config::tiny();
-    c.num_points = 256;
-    c.num_mesh_queries = 256;
+    c.fusion.num_points = 256;
+    c.fusion.num_mesh_queries = 256;
     c
 }
 
 fn pair_batch(ds: &Dataset, k: usize, cfg: &Config) -> Batch {
     let (f1, f2) = (ds.read_frame(k).unwrap(), ds.read_frame(k + 1).unwrap());
-    let s1 = sample_frame(&f1, 8000, cfg.voxel_size, cfg.num_points, 1).unwrap();
-    let s2 = sample_frame(&f2, 8000, cfg.voxel_size, cfg.num_points, 2).unwrap();
-    let q =
-        SurfaceSamples::new(&f2.mesh.nocs_verts, &f2.mesh.faces, cfg.num_mesh_queries, 3).unwrap();
+    let s1 = sample_frame(&f1, 8000, cfg.fusion.voxel_size, cfg.fusion.num_points, 1).unwrap();
+    let s2 = sample_frame(&f2, 8000, cfg.fusion.voxel_size, cfg.fusion.num_points, 2).unwrap();
+    let q = SurfaceSamples::new(
+        &f2.mesh.nocs_verts,
+        &f2.mesh.faces,
+        cfg.fusion.num_mesh_queries,
+        3,
+    )
+    .unwrap();
     let mesh_nocs = q.eval(&f2.mesh.nocs_verts);
     Batch {
         batch_size: 1,
@@ -45,6 +50,7 @@ fn pair_batch(ds: &Dataset, k: usize, cfg: &Config) -> Batch {
         gt_nocs2: s2.gt_nocs,
         gt_mesh_nocs: mesh_nocs,
         gt_mesh_points: q.eval(&f2.mesh.verts),
+        ..Default::default()
     }
 }
 
@@ -101,7 +107,7 @@ fn overfits_one_pair_and_round_trips_through_a_checkpoint() {
     assert_eq!(diff, 0.0);
     // A checkpoint of another shape is refused with the mismatch listed.
     let mut other = cfg.clone();
-    other.feature_dim = 32;
+    other.fusion.feature_dim = 32;
     let vm3 = VarMap::new();
     GarmentTracking::new(
         &other,
@@ -123,9 +129,9 @@ fn tracks_through_the_shared_loop() {
         GarmentTracking::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
     assert_eq!(model.name(), "garmenttracking");
     let opts = TrackOptions {
-        num_points: cfg.num_points,
-        num_mesh_queries: cfg.num_mesh_queries,
-        voxel_size: cfg.voxel_size,
+        num_points: cfg.fusion.num_points,
+        num_mesh_queries: cfg.fusion.num_mesh_queries,
+        voxel_size: cfg.fusion.voxel_size,
         max_refine_mesh_step: 1,
         ..TrackOptions::default()
     };
@@ -149,4 +155,32 @@ fn tracks_through_the_shared_loop() {
     )
     .unwrap_err();
     assert!(e.to_string().contains("expects 256 points"), "{e}");
+}
+
+#[test]
+fn search_prior_widens_the_search_embedding() {
+    let mut cfg = test_config();
+    cfg.fusion.search_nocs_prior = true;
+    let vm = VarMap::new();
+    GarmentTracking::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    // The search positional embedding reads [xyz, prior NOCS]: 6 inputs.
+    let name = "predictor.transformer.decoder.self_posembed.position_embedding_head.0.weight";
+    let w = vm.data().lock().unwrap()[name].as_tensor().dims().to_vec();
+    assert_eq!(w, vec![cfg.fusion.d_model, 6]);
+    // A checkpoint without the prior does not load into a model with it: the embedding is mis-shaped.
+    let plain = test_config();
+    let vm0 = VarMap::new();
+    GarmentTracking::new(
+        &plain,
+        VarBuilder::from_varmap(&vm0, DType::F32, &Device::Cpu),
+    )
+    .unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let ck = gaptdar::hub::save(dir.path(), &plain, &vm0, "card").unwrap();
+    match ck.load_weights(&vm) {
+        Err(gaptdar::Error::WeightsMismatch { mis_shaped, .. }) => {
+            assert!(mis_shaped.iter().any(|m| m.0 == name), "{mis_shaped:?}")
+        }
+        other => panic!("expected WeightsMismatch, got {other:?}"),
+    }
 }

@@ -284,3 +284,28 @@ fn frame_sampling_pipeline() {
         coarse.points.iter().map(|p| p.map(f32::to_bits)).collect();
     assert!(distinct.len() < 100 && coarse.points.len() == 100);
 }
+
+#[test]
+fn propagation_matches_brute_force_and_checks_lengths() {
+    // Deterministic pseudo-random clouds (an LCG), so the test needs no RNG crate.
+    let mut s = 12345u64;
+    let mut next = || {
+        s = s
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (s >> 40) as f32 / (1u64 << 24) as f32
+    };
+    let src: Vec<[f32; 3]> = (0..300).map(|_| [next(), next(), next()]).collect();
+    let vals: Vec<[f32; 3]> = (0..300).map(|i| [i as f32, 0.0, 1.0]).collect();
+    let queries: Vec<[f32; 3]> = (0..200).map(|_| [next(), next(), next()]).collect();
+    let got = gaptdar::geom::knn::propagate(&src, &vals, &queries).unwrap();
+    for (q, g) in queries.iter().zip(&got) {
+        let d = |p: &[f32; 3]| (0..3).map(|k| (p[k] - q[k]).powi(2)).sum::<f32>();
+        let best = (0..src.len())
+            .min_by(|&a, &b| d(&src[a]).total_cmp(&d(&src[b])))
+            .unwrap();
+        assert_eq!(g[0] as usize, best);
+    }
+    assert!(gaptdar::geom::knn::propagate(&src, &vals[1..], &queries).is_err());
+    assert!(gaptdar::geom::knn::propagate(&[], &[], &queries).is_err());
+}

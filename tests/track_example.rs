@@ -20,15 +20,15 @@ fn generate_track_and_draw() {
     let ds = Dataset::open(&root).unwrap();
 
     let mut cfg = Config::tiny();
-    cfg.num_points = 300;
-    cfg.num_mesh_queries = 300;
+    cfg.fusion.num_points = 300;
+    cfg.fusion.num_mesh_queries = 300;
     let vm = VarMap::new();
     let mut model =
         GarmentTracking::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
     let opts = TrackOptions {
-        num_points: cfg.num_points,
-        num_mesh_queries: cfg.num_mesh_queries,
-        voxel_size: cfg.voxel_size,
+        num_points: cfg.fusion.num_points,
+        num_mesh_queries: cfg.fusion.num_mesh_queries,
+        voxel_size: cfg.fusion.voxel_size,
         grip_intervals_only: false,
         ..TrackOptions::default()
     };

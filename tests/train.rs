@@ -75,8 +75,8 @@ fn schedule_warms_up_then_decays_to_a_tenth() {
 fn trains_and_reports() {
     let ds = fixture();
     let mut cfg = Config::tiny();
-    cfg.num_points = SIZES.num_points;
-    cfg.num_mesh_queries = SIZES.num_mesh_queries;
+    cfg.fusion.num_points = SIZES.num_points;
+    cfg.fusion.num_mesh_queries = SIZES.num_mesh_queries;
     let vm = VarMap::new();
     let model =
         GarmentTracking::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();

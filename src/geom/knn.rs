@@ -61,6 +61,28 @@ impl NearestNeighbors {
     }
 }
 
+/// For every query, the value carried by its nearest source point (nearest-neighbour propagation).
+///
+/// ```
+/// let v = gaptdar::geom::knn::propagate(&[[0.0; 3], [1.0, 0.0, 0.0]], &[[0.1; 3], [0.9; 3]], &[[0.8, 0.0, 0.0]]).unwrap();
+/// assert_eq!(v, vec![[0.9; 3]]);
+/// ```
+pub fn propagate(
+    source: &[[f32; 3]],
+    values: &[[f32; 3]],
+    queries: &[[f32; 3]],
+) -> Result<Vec<[f32; 3]>> {
+    if values.len() != source.len() {
+        return Err(Error::invalid(format!(
+            "propagate: {} values for {} source points",
+            values.len(),
+            source.len()
+        )));
+    }
+    let nn = NearestNeighbors::new(source)?;
+    Ok(queries.iter().map(|&q| values[nn.nearest(q).0]).collect())
+}
+
 /// Euclidean distance in f64.
 pub fn dist(a: [f32; 3], b: [f32; 3]) -> f64 {
     (0..3)

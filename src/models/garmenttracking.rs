@@ -17,6 +17,7 @@
 //! Deviation (docs/models.md): the released code samples the volume with query x on the volume's last axis
 //! (NOCS z); here each query axis samples its own axis. Checkpoints of the original code therefore do not load.
 
+use crate::geom::knn::propagate;
 use crate::nn::attention::FusionTransformer;
 use crate::nn::dense3d::{UNet3D, UNet3DConfig};
 use crate::nn::grid::{grid_index, scatter_max_volume, trilinear_sample};
@@ -38,11 +39,10 @@ fn unit_temperature() -> f64 {
 /// The model name stored in `config.json`.
 pub const MODEL_NAME: &str = "garmenttracking";
 
-/// Configuration; mirrors `config.json`.
+/// Settings of the fusion stage (stage 1 NOCS predictor and stage 2 refiner), shared with GaPT-DAR, whose §4.1
+/// is this stage. Flattened into each model's `config.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Config {
-    /// Always `"garmenttracking"`: a checkpoint of another model is refused by name.
-    pub model: String,
+pub struct FusionConfig {
     /// Points per frame (the transformer needs exactly this many).
     pub num_points: usize,
     /// Mesh NOCS queries per frame.
@@ -57,6 +57,10 @@ pub struct Config {
     /// Softmax temperature of the attention scores (cosine similarities): 1 in the released code.
     #[serde(default = "unit_temperature")]
     pub attention_temperature: f64,
+    /// Not in the released code: the search side's positional embedding also gets the previous NOCS of each
+    /// point's nearest frame-k point, `[xyz, nocs_k(nn)]` (docs/models.md, "Decisions").
+    #[serde(default)]
+    pub search_nocs_prior: bool,
     /// Fused per-point feature width.
     pub feature_dim: usize,
     /// NOCS bins per axis.
@@ -67,6 +71,96 @@ pub struct Config {
     pub refiner_mesh_global: [usize; 3],
     pub refiner_point_head: [usize; 2],
     pub refiner_mesh_head: [usize; 2],
+}
+
+impl FusionConfig {
+    /// The released code's settings: 4000 points, 6000 queries, 2.5 mm voxels, d = 64, features 128.
+    pub fn paper() -> Self {
+        FusionConfig {
+            num_points: 4000,
+            num_mesh_queries: 6000,
+            voxel_size: 0.0025,
+            backbone: ResUNetConfig::paper(),
+            d_model: 64,
+            ffn_hidden: 64,
+            dropout: 0.1,
+            attention_temperature: 1.0,
+            search_nocs_prior: false,
+            feature_dim: 128,
+            nocs_bins: 64,
+            refiner_point: [256, 256, 1024],
+            refiner_mesh: [64, 128, 1024],
+            refiner_mesh_global: [512, 512, 1024],
+            refiner_point_head: [1024, 512],
+            refiner_mesh_head: [512, 256],
+        }
+    }
+
+    /// The CPU preset: 1000 points, 2000 queries, 5 mm voxels, d = 32, features 64, narrow refiner, and the
+    /// nearest-previous-NOCS prior on the search side (docs/models.md has the measurements behind it).
+    pub fn tiny() -> Self {
+        let mut backbone = ResUNetConfig::small();
+        backbone.out_channels = 32;
+        FusionConfig {
+            num_points: 1000,
+            num_mesh_queries: 2000,
+            voxel_size: 0.005,
+            backbone,
+            d_model: 32,
+            ffn_hidden: 32,
+            dropout: 0.0,
+            attention_temperature: 1.0,
+            search_nocs_prior: true,
+            feature_dim: 64,
+            nocs_bins: 64,
+            refiner_point: [64, 64, 128],
+            refiner_mesh: [32, 64, 128],
+            refiner_mesh_global: [64, 64, 128],
+            refiner_point_head: [128, 64],
+            refiner_mesh_head: [64, 32],
+        }
+    }
+
+    /// The per-frame sizes the fusion stage trains and tracks at.
+    pub fn pair_sizes(&self) -> PairSizes {
+        PairSizes {
+            num_presample: 8000,
+            num_points: self.num_points,
+            num_mesh_queries: self.num_mesh_queries,
+            voxel_size: self.voxel_size,
+        }
+    }
+
+    /// Checks the fields' consistency; `model` names the model in the error.
+    pub fn check(&self, model: &str) -> Result<()> {
+        let bad = |m: String| Err(Error::Config(format!("{model} config: {m}")));
+        if self.backbone.out_channels != self.d_model {
+            return bad(format!(
+                "backbone out_channels {} must equal d_model {}",
+                self.backbone.out_channels, self.d_model
+            ));
+        }
+        if !(self.attention_temperature > 0.0 && self.attention_temperature <= 80.0) {
+            return bad(format!(
+                "attention_temperature {} must be in (0, 80]",
+                self.attention_temperature
+            ));
+        }
+        if self.nocs_bins < 2 || self.num_points == 0 || self.num_mesh_queries == 0 {
+            return bad("bins, points and queries must be positive".into());
+        }
+        Ok(())
+    }
+}
+
+/// Configuration; mirrors `config.json` (the fusion-stage fields are flattened into it).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Config {
+    /// Always `"garmenttracking"`: a checkpoint of another model is refused by name.
+    pub model: String,
+    /// Stages 1 and 2.
+    #[serde(flatten)]
+    pub fusion: FusionConfig,
     /// Warp-field volume edge (voxels per axis).
     pub volume_size: usize,
     /// Per-point MLP before the scatter: hidden width (its output is `unet.in_channels`).
@@ -83,21 +177,7 @@ impl Config {
     pub fn paper() -> Self {
         Config {
             model: MODEL_NAME.into(),
-            num_points: 4000,
-            num_mesh_queries: 6000,
-            voxel_size: 0.0025,
-            backbone: ResUNetConfig::paper(),
-            d_model: 64,
-            ffn_hidden: 64,
-            dropout: 0.1,
-            attention_temperature: 1.0,
-            feature_dim: 128,
-            nocs_bins: 64,
-            refiner_point: [256, 256, 1024],
-            refiner_mesh: [64, 128, 1024],
-            refiner_mesh_global: [512, 512, 1024],
-            refiner_point_head: [1024, 512],
-            refiner_mesh_head: [512, 256],
+            fusion: FusionConfig::paper(),
             volume_size: 32,
             volume_hidden: 256,
             unet: UNet3DConfig::paper(),
@@ -106,28 +186,12 @@ impl Config {
         }
     }
 
-    /// A CPU preset: 1000 points, 2000 queries, 5 mm voxels, narrow layers and a 16³ volume (docs/models.md has
-    /// the measurements behind it).
+    /// A CPU preset: [`FusionConfig::tiny`], a 16³ volume and a narrow UNet3D (docs/models.md has the
+    /// measurements behind it).
     pub fn tiny() -> Self {
-        let mut backbone = ResUNetConfig::small();
-        backbone.out_channels = 32;
         Config {
             model: MODEL_NAME.into(),
-            num_points: 1000,
-            num_mesh_queries: 2000,
-            voxel_size: 0.005,
-            backbone,
-            d_model: 32,
-            ffn_hidden: 32,
-            dropout: 0.0,
-            attention_temperature: 1.0,
-            feature_dim: 64,
-            nocs_bins: 64,
-            refiner_point: [64, 64, 128],
-            refiner_mesh: [32, 64, 128],
-            refiner_mesh_global: [64, 64, 128],
-            refiner_point_head: [128, 64],
-            refiner_mesh_head: [64, 32],
+            fusion: FusionConfig::tiny(),
             volume_size: 16,
             volume_hidden: 64,
             unet: UNet3DConfig {
@@ -143,28 +207,17 @@ impl Config {
     }
 
     fn check(&self) -> Result<()> {
-        let bad = |m: String| Err(Error::Config(format!("garmenttracking config: {m}")));
         if self.model != MODEL_NAME {
-            return bad(format!("model is {:?}", self.model));
+            return Err(Error::Config(format!(
+                "garmenttracking config: model is {:?}",
+                self.model
+            )));
         }
-        if self.backbone.out_channels != self.d_model {
-            return bad(format!(
-                "backbone out_channels {} must equal d_model {}",
-                self.backbone.out_channels, self.d_model
+        self.fusion.check(MODEL_NAME)?;
+        if self.volume_size < 2 {
+            return Err(Error::Config(
+                "garmenttracking config: volume size must be at least 2".into(),
             ));
-        }
-        if !(self.attention_temperature > 0.0 && self.attention_temperature <= 80.0) {
-            return bad(format!(
-                "attention_temperature {} must be in (0, 80]",
-                self.attention_temperature
-            ));
-        }
-        if self.nocs_bins < 2
-            || self.volume_size < 2
-            || self.num_points == 0
-            || self.num_mesh_queries == 0
-        {
-            return bad("bins, volume size, points and queries must be positive".into());
         }
         Ok(())
     }
@@ -191,7 +244,7 @@ pub fn decode_bins(logits: &Tensor) -> Result<Tensor> {
 }
 
 /// Mean cross-entropy over points × axes of logits (B, N, bins, 3) against NOCS targets (B·N rows).
-fn bin_cross_entropy(logits: &Tensor, target: &[[f32; 3]]) -> Result<Tensor> {
+pub fn bin_cross_entropy(logits: &Tensor, target: &[[f32; 3]]) -> Result<Tensor> {
     let (b, n, bins, _) = logits.dims4()?;
     let mut onehot = vec![0f32; b * n * 3 * bins];
     for (i, t) in target.iter().enumerate() {
@@ -206,7 +259,8 @@ fn bin_cross_entropy(logits: &Tensor, target: &[[f32; 3]]) -> Result<Tensor> {
     Ok((logp.mul(&onehot)?.sum_all()?.neg()? / (b * n * 3) as f64)?)
 }
 
-fn rows(t: &[[f32; 3]], b: usize, dev: &Device) -> Result<Tensor> {
+/// `B·N` rows as a (B, N, 3) tensor.
+pub fn rows(t: &[[f32; 3]], b: usize, dev: &Device) -> Result<Tensor> {
     let n = t.len() / b.max(1);
     Ok(Tensor::from_vec(
         t.iter().flatten().copied().collect::<Vec<f32>>(),
@@ -215,7 +269,8 @@ fn rows(t: &[[f32; 3]], b: usize, dev: &Device) -> Result<Tensor> {
     )?)
 }
 
-fn to_rows(t: &Tensor) -> Result<Vec<[f32; 3]>> {
+/// A (…, 3) tensor as rows.
+pub fn to_rows(t: &Tensor) -> Result<Vec<[f32; 3]>> {
     let v = t.flatten_all()?.to_vec1::<f32>()?;
     Ok(v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
 }
@@ -227,7 +282,8 @@ fn to_rows(t: &Tensor) -> Result<Vec<[f32; 3]>> {
 /// A batch of frame pairs (shared by the fusion-stage models; see [`crate::train::PairBatch`]).
 pub type Batch = PairBatch;
 
-fn check_batch(x: &Batch, cfg: &Config, targets: bool) -> Result<()> {
+/// Checks a batch's row counts against `cfg` and its inputs for non-finite values (typed errors, no panics).
+pub fn check_batch(x: &Batch, cfg: &FusionConfig, targets: bool) -> Result<()> {
     let (b, n, m) = (x.batch_size, cfg.num_points, cfg.num_mesh_queries);
     let mut parts = vec![
         ("pos1", x.pos1.len(), b * n),
@@ -302,15 +358,16 @@ struct NocsPredictor {
 }
 
 impl NocsPredictor {
-    fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+    fn new(cfg: &FusionConfig, vb: VarBuilder) -> Result<Self> {
         let f = cfg.feature_dim;
         Ok(Self {
             backbone: SparseResUNet::new(&cfg.backbone, vb.pp("backbone"))?,
-            transformer: FusionTransformer::new(
+            transformer: FusionTransformer::with_pos_dims(
                 cfg.d_model,
                 cfg.ffn_hidden,
                 cfg.dropout,
                 0,
+                [6, if cfg.search_nocs_prior { 6 } else { 3 }],
                 vb.pp("transformer"),
             )?
             .with_temperature(cfg.attention_temperature),
@@ -333,7 +390,7 @@ impl NocsPredictor {
     /// Per-point backbone features (B, N, d) of one frame.
     fn frame_features(
         &self,
-        cfg: &Config,
+        cfg: &FusionConfig,
         pos: &[[f32; 3]],
         rgb: &[[f32; 3]],
         b: usize,
@@ -361,7 +418,7 @@ impl NocsPredictor {
     /// (logits (B, N, bins, 3), fused features (B, N, f)).
     fn forward(
         &self,
-        cfg: &Config,
+        cfg: &FusionConfig,
         x: &Batch,
         dev: &Device,
         train: bool,
@@ -369,9 +426,15 @@ impl NocsPredictor {
         let b = x.batch_size;
         let f1 = self.frame_features(cfg, &x.pos1, &x.rgb1, b, dev, train)?;
         let f2 = self.frame_features(cfg, &x.pos2, &x.rgb2, b, dev, train)?;
-        // Template position = [xyz, previous NOCS] (B, N, 6); search position = xyz (B, N, 3).
+        // Template position = [xyz, previous NOCS] (B, N, 6); search position = xyz (B, N, 3), or with the
+        // nearest-point prior [xyz, previous NOCS of the nearest frame-k point] (B, N, 6).
         let p1 = Tensor::cat(&[rows(&x.pos1, b, dev)?, rows(&x.nocs1, b, dev)?], 2)?;
-        let p2 = rows(&x.pos2, b, dev)?;
+        let p2 = if cfg.search_nocs_prior {
+            let prior = nearest_previous_nocs(x, b)?;
+            Tensor::cat(&[rows(&x.pos2, b, dev)?, rows(&prior, b, dev)?], 2)?
+        } else {
+            rows(&x.pos2, b, dev)?
+        };
         let fused = self.transformer.forward_t(&f1, &p1, &f2, &p2, train)?;
         let features = self.fea_layer.forward_t(&fused, train)?;
         let logits = self.nocs_layer.forward_t(&features, train)?;
@@ -379,6 +442,21 @@ impl NocsPredictor {
         let logits = logits.reshape((b, cfg.num_points, cfg.nocs_bins, 3))?;
         Ok((logits, features))
     }
+}
+
+/// For every frame-(k+1) point, the frame-k NOCS of its nearest frame-k point (per batch element; B·N rows).
+fn nearest_previous_nocs(x: &Batch, b: usize) -> Result<Vec<[f32; 3]>> {
+    let n = x.pos1.len() / b;
+    let m = x.pos2.len() / b;
+    let mut out = Vec::with_capacity(x.pos2.len());
+    for i in 0..b {
+        out.extend(propagate(
+            &x.pos1[i * n..(i + 1) * n],
+            &x.nocs1[i * n..(i + 1) * n],
+            &x.pos2[i * m..(i + 1) * m],
+        )?);
+    }
+    Ok(out)
 }
 
 // ---------------------------------------------------------------------------------------------------------------
@@ -395,7 +473,7 @@ struct Refiner {
 }
 
 impl Refiner {
-    fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+    fn new(cfg: &FusionConfig, vb: VarBuilder) -> Result<Self> {
         let [p1, _, pg] = cfg.refiner_point;
         let [m1, _, mg] = cfg.refiner_mesh;
         let point_in = 3 + 3 + 3 * cfg.nocs_bins + cfg.feature_dim;
@@ -436,7 +514,7 @@ impl Refiner {
     /// (refined logits (B, N, bins, 3), refined mesh NOCS (B, M, 3)).
     fn forward(
         &self,
-        cfg: &Config,
+        cfg: &FusionConfig,
         logits: &Tensor,
         features: &Tensor,
         x: &Batch,
@@ -510,7 +588,7 @@ impl WarpField {
         let c = cfg.unet.in_channels;
         Ok(Self {
             point_mlp: SharedMlp::new(
-                &[cfg.feature_dim + 6, cfg.volume_hidden, c],
+                &[cfg.fusion.feature_dim + 6, cfg.volume_hidden, c],
                 MlpOrder::BnRelu,
                 true,
                 vb.pp("point_mlp"),
@@ -579,35 +657,28 @@ impl WarpField {
 // The model
 // ---------------------------------------------------------------------------------------------------------------
 
-/// GarmentTracking: stage 1 + refiner + warp field.
+/// Stages 1 and 2 (NOCS predictor and refiner): GarmentTracking's inter-frame fusion, which GaPT-DAR's §4.1
+/// reuses. Tensor names `predictor.*`, `refiner.*` under the model's root.
 #[derive(Debug, Clone)]
-pub struct GarmentTracking {
-    cfg: Config,
+pub struct FusionStage {
+    cfg: FusionConfig,
     predictor: NocsPredictor,
     refiner: Refiner,
-    warp: WarpField,
     device: Device,
 }
 
-impl GarmentTracking {
-    /// Builds the network; tensor names are `predictor.*`, `refiner.*`, `warp.*`.
-    pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
-        cfg.check()?;
+impl FusionStage {
+    /// Builds both stages under `vb` (`vb.pp("predictor")`, `vb.pp("refiner")`).
+    pub fn new(cfg: &FusionConfig, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
             cfg: cfg.clone(),
             predictor: NocsPredictor::new(cfg, vb.pp("predictor"))?,
             refiner: Refiner::new(cfg, vb.pp("refiner"))?,
-            warp: WarpField::new(cfg, vb.pp("warp"))?,
             device: vb.device().clone(),
         })
     }
 
-    /// The configuration.
-    pub fn config(&self) -> &Config {
-        &self.cfg
-    }
-
-    /// Stages 1 and 2.
+    /// Logits, refined logits, refined mesh NOCS and fused features of a checked batch.
     pub fn forward(&self, x: &Batch, train: bool) -> Result<Output> {
         check_batch(x, &self.cfg, false)?;
         let (logits, features) = self.predictor.forward(&self.cfg, x, &self.device, train)?;
@@ -620,6 +691,68 @@ impl GarmentTracking {
             refined_mesh_nocs,
             features,
         })
+    }
+
+    /// The stage's loss terms `(CE, refined CE, mesh NOCS MSE)` against the batch's targets.
+    pub fn losses(&self, out: &Output, x: &Batch) -> Result<[Tensor; 3]> {
+        check_batch(x, &self.cfg, true)?;
+        let ce = bin_cross_entropy(&out.logits, &x.gt_nocs2)?;
+        let rce = bin_cross_entropy(&out.refined_logits, &x.gt_nocs2)?;
+        let mesh = candle_nn::loss::mse(
+            &out.refined_mesh_nocs,
+            &rows(&x.gt_mesh_nocs, x.batch_size, &self.device)?,
+        )?;
+        Ok([ce, rce, mesh])
+    }
+}
+
+/// GarmentTracking: stage 1 + refiner + warp field.
+#[derive(Debug, Clone)]
+pub struct GarmentTracking {
+    cfg: Config,
+    fusion: FusionStage,
+    warp: WarpField,
+    device: Device,
+}
+
+impl GarmentTracking {
+    /// Builds the network; tensor names are `predictor.*`, `refiner.*`, `warp.*`.
+    pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        cfg.check()?;
+        Ok(Self {
+            cfg: cfg.clone(),
+            fusion: FusionStage::new(&cfg.fusion, vb.clone())?,
+            warp: WarpField::new(cfg, vb.pp("warp"))?,
+            device: vb.device().clone(),
+        })
+    }
+
+    /// Loads a checkpoint by name or path (`hub::resolve`: a directory, the crate's `checkpoints/`, or the
+    /// HuggingFace cache), checking its config names this model and its weights match the config.
+    ///
+    /// ```
+    /// use gaptdar::models::garmenttracking::GarmentTracking;
+    /// let model = GarmentTracking::from_pretrained("garmenttracking-shirt", &candle_core::Device::Cpu)?;
+    /// assert_eq!(model.config().fusion.num_points, 1000);
+    /// # Ok::<(), gaptdar::Error>(())
+    /// ```
+    pub fn from_pretrained(name: &str, device: &Device) -> Result<Self> {
+        let ckpt = crate::hub::resolve(name)?;
+        let cfg: Config = ckpt.config(MODEL_NAME)?;
+        let varmap = candle_nn::VarMap::new();
+        let model = Self::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, device))?;
+        ckpt.load_weights(&varmap)?;
+        Ok(model)
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &Config {
+        &self.cfg
+    }
+
+    /// Stages 1 and 2.
+    pub fn forward(&self, x: &Batch, train: bool) -> Result<Output> {
+        self.fusion.forward(x, train)
     }
 
     /// Task-space positions (B, M, 3) of mesh NOCS `queries` given stage-1 `features` placed at `point_nocs`.
@@ -646,15 +779,10 @@ impl GarmentTracking {
 
     /// The training loss, stage 3 teacher-forced with GT point and mesh NOCS.
     pub fn forward_train(&self, x: &Batch) -> Result<Losses> {
-        check_batch(x, &self.cfg, true)?;
+        check_batch(x, &self.cfg.fusion, true)?;
         let out = self.forward(x, true)?;
         let b = x.batch_size;
-        let ce = bin_cross_entropy(&out.logits, &x.gt_nocs2)?;
-        let rce = bin_cross_entropy(&out.refined_logits, &x.gt_nocs2)?;
-        let mesh = candle_nn::loss::mse(
-            &out.refined_mesh_nocs,
-            &rows(&x.gt_mesh_nocs, b, &self.device)?,
-        )?;
+        let [ce, rce, mesh] = self.fusion.losses(&out, x)?;
         let warped = self.warp(&out.features, &x.gt_nocs2, &x.pos2, &x.gt_mesh_nocs, true)?;
         let warp = candle_nn::loss::mse(&warped, &rows(&x.gt_mesh_points, b, &self.device)?)?;
         let [w0, w1, w2, w3] = self.cfg.loss_weights;
@@ -675,8 +803,12 @@ impl PoseTracker for GarmentTracking {
         MODEL_NAME
     }
 
+    fn sizes(&self) -> Option<PairSizes> {
+        Some(self.cfg.fusion.pair_sizes())
+    }
+
     fn step(&mut self, obs: &Observation) -> Result<Prediction> {
-        let (n, m) = (self.cfg.num_points, self.cfg.num_mesh_queries);
+        let (n, m) = (self.cfg.fusion.num_points, self.cfg.fusion.num_mesh_queries);
         if obs.points.len() != n || obs.prev_points.len() != n || obs.mesh_nocs.len() != m {
             return Err(Error::invalid(format!(
                 "garmenttracking expects {n} points and {m} mesh queries per frame (track with --points {n} --queries {m}), got {} / {} / {}",
@@ -716,12 +848,7 @@ impl PoseTracker for GarmentTracking {
 
 impl Trainable for GarmentTracking {
     fn pair_sizes(&self) -> PairSizes {
-        PairSizes {
-            num_presample: 8000,
-            num_points: self.cfg.num_points,
-            num_mesh_queries: self.cfg.num_mesh_queries,
-            voxel_size: self.cfg.voxel_size,
-        }
+        self.cfg.fusion.pair_sizes()
     }
 
     fn loss(&self, batch: &PairBatch) -> Result<(Tensor, Vec<(&'static str, f32)>)> {

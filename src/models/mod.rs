@@ -1,3 +1,37 @@
 //! The model zoo: one file per model, reading in its paper's (or released code's) order.
+//!
+//! [`load_tracker`] builds any of them from a checkpoint, by the `"model"` field of its `config.json`.
 
 pub mod garmenttracking;
+
+use crate::track::{NearestNeighborTracker, PoseTracker};
+use crate::{Error, Result};
+use candle_core::Device;
+
+/// The models [`load_tracker`] knows, plus the non-learned baseline `nn-propagation`.
+pub const MODELS: &[&str] = &["garmenttracking", "nn-propagation"];
+
+/// A tracker from a checkpoint name or path (`hub::resolve`), or the non-learned `nn-propagation` baseline.
+///
+/// ```
+/// let t = gaptdar::models::load_tracker("nn-propagation", &candle_core::Device::Cpu)?;
+/// assert_eq!(t.name(), "nn-propagation");
+/// assert!(gaptdar::models::load_tracker("no-such-model", &candle_core::Device::Cpu).is_err());
+/// # Ok::<(), gaptdar::Error>(())
+/// ```
+pub fn load_tracker(name: &str, device: &Device) -> Result<Box<dyn PoseTracker>> {
+    if name == "nn-propagation" {
+        return Ok(Box::new(NearestNeighborTracker));
+    }
+    let ckpt = crate::hub::resolve(name)?;
+    match ckpt.model_name()?.as_str() {
+        garmenttracking::MODEL_NAME => Ok(Box::new(
+            garmenttracking::GarmentTracking::from_pretrained(&ckpt.dir.to_string_lossy(), device)?,
+        )),
+        other => Err(Error::Config(format!(
+            "{}: unknown model {other:?} (known: {})",
+            ckpt.config_path().display(),
+            MODELS.join(", ")
+        ))),
+    }
+}

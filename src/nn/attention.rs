@@ -353,12 +353,31 @@ pub struct FusionTransformer {
 }
 
 impl FusionTransformer {
-    /// Width `d` (64 upstream), FFN hidden `hidden` (64), dropout `p` (0.1), dropout seed.
+    /// Width `d` (64 upstream), FFN hidden `hidden` (64), dropout `p` (0.1), dropout seed; template positions
+    /// 6-D (xyz + previous NOCS), search positions 3-D (xyz), as upstream.
     pub fn new(d: usize, hidden: usize, p: f64, seed: u64, vb: VarBuilder) -> Result<Self> {
+        Self::with_pos_dims(d, hidden, p, seed, [6, 3], vb)
+    }
+    /// As [`Self::new`] with the template and search position widths given.
+    pub fn with_pos_dims(
+        d: usize,
+        hidden: usize,
+        p: f64,
+        seed: u64,
+        [template_pos, search_pos]: [usize; 2],
+        vb: VarBuilder,
+    ) -> Result<Self> {
         Ok(Self {
             self_attn: AttentionBlock::new(d, hidden, p, seed, vb.pp("self_attn"))?,
-            encoder: EncoderLayer::new(6, d, vb.pp("encoder"))?,
-            decoder: DecoderLayer::new(3, d, hidden, p, seed.wrapping_add(1), vb.pp("decoder"))?,
+            encoder: EncoderLayer::new(template_pos, d, vb.pp("encoder"))?,
+            decoder: DecoderLayer::new(
+                search_pos,
+                d,
+                hidden,
+                p,
+                seed.wrapping_add(1),
+                vb.pp("decoder"),
+            )?,
         })
     }
     /// Sets the softmax temperature of all three attentions (1 upstream).

@@ -1,0 +1,303 @@
+//! Evaluates trackers over the test split of VR-Folding-layout roots and writes a Table-1-style comparison.
+//!
+//! ```text
+//! cargo run --release --example eval -- --models garmenttracking-shirt,nn-propagation --categories shirt
+//! cargo run --release --example eval -- --models garmenttracking-shirt --data vr_folding.zarr/Tshirt --task folding
+//! cargo run --release --example eval -- --models garmenttracking-shirt --noise 0,1,2,3 --frame-keep 1,0.5,0.25
+//! ```
+//!
+//! Without `--data`, each category × task gets test videos generated on the fly with a fixed seed (instances the
+//! bundled checkpoints never saw). Writes `out/eval/results.json` (one row per model × category × task ×
+//! setting) and `out/eval/results.md` (the paper's Table 1 layout, and Table 4 when several noise levels or
+//! frame-keep ratios are given).
+
+use anyhow::{bail, Context, Result};
+use candle_core::Device;
+use clap::Parser;
+use gaptdar::data::{Category, Dataset, Split, Task};
+use gaptdar::metrics::Report;
+use gaptdar::models::load_tracker;
+use gaptdar::track::{track_video, GtCorrespondence, TrackOptions};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde_json::{json, Value};
+use std::path::PathBuf;
+
+#[derive(Parser)]
+#[command(about = "Evaluate gaptdar trackers on VR-Folding-layout test splits")]
+struct Args {
+    /// Comma-separated checkpoint names or paths, or `nn-propagation` (the non-learned baseline).
+    #[arg(long, value_delimiter = ',', required = true)]
+    models: Vec<String>,
+    /// Categories to generate test videos for (without --data).
+    #[arg(long, value_delimiter = ',', default_value = "shirt")]
+    categories: Vec<String>,
+    /// Tasks to generate test videos for (without --data), or the task of every --data root.
+    #[arg(
+        long = "task",
+        value_delimiter = ',',
+        default_value = "folding,flattening"
+    )]
+    tasks: Vec<String>,
+    /// VR-Folding-layout category roots to evaluate instead of generated data (repeatable).
+    #[arg(long)]
+    data: Vec<PathBuf>,
+    /// Generated test videos per category × task.
+    #[arg(long, default_value_t = 4)]
+    videos: usize,
+    /// Frames per generated video.
+    #[arg(long, default_value_t = 24)]
+    frames: usize,
+    /// Seed of the generated test videos (training data used seed 0).
+    #[arg(long, default_value_t = 2000)]
+    seed: u64,
+    /// First-frame noise levels (GaPT-DAR Table 3), comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "0")]
+    noise: Vec<u32>,
+    /// Frame-keep ratios, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "1")]
+    frame_keep: Vec<f64>,
+    /// Score against exact correspondences instead of the nearest-GT-NOCS protocol.
+    #[arg(long)]
+    exact_gt: bool,
+    #[arg(long, default_value = "out/eval")]
+    out: PathBuf,
+}
+
+/// A root to evaluate and what it holds.
+struct Root {
+    ds: Dataset,
+    category: Category,
+    task: Task,
+}
+
+fn roots(args: &Args) -> Result<Vec<Root>> {
+    let mut out = Vec::new();
+    if !args.data.is_empty() {
+        let task: Task = args.tasks.first().context("--task")?.parse()?;
+        for p in &args.data {
+            let ds = Dataset::open(p).with_context(|| format!("opening {}", p.display()))?;
+            let category = ds
+                .category()
+                .with_context(|| format!("{}: no known category", p.display()))?;
+            let task = match ds.root_attrs().get("task").and_then(Value::as_str) {
+                Some(t) => t.parse()?,
+                None => task,
+            };
+            out.push(Root { ds, category, task });
+        }
+        return Ok(out);
+    }
+    for c in &args.categories {
+        let category: Category = c.parse()?;
+        for t in &args.tasks {
+            let task: Task = t.parse()?;
+            let dir = args
+                .out
+                .join("data")
+                .join(format!("{}-{task}", category.slug()))
+                .join(category.dataset_name());
+            if dir.exists() {
+                std::fs::remove_dir_all(&dir)?;
+            }
+            let mut g = gaptdar::synth::GenConfig::new(category, task);
+            g.frames = args.frames;
+            g.seed = args.seed;
+            eprintln!(
+                "generating {} {task} test videos of {category} (seed {})",
+                args.videos, args.seed
+            );
+            let videos = (0..args.videos as u32)
+                .map(|v| gaptdar::synth::generate_video(&g, v, None))
+                .collect::<gaptdar::Result<Vec<_>>>()?;
+            gaptdar::synth::output::write_root(&dir, category, &videos)?;
+            out.push(Root {
+                ds: Dataset::open(&dir)?,
+                category,
+                task,
+            });
+        }
+    }
+    Ok(out)
+}
+
+fn main() -> Result<()> {
+    let args = Args::parse();
+    let device = Device::Cpu;
+    let roots = roots(&args)?;
+    let mut rows: Vec<Value> = Vec::new();
+    for name in &args.models {
+        let mut tracker = load_tracker(name, &device).with_context(|| format!("model {name}"))?;
+        for root in &roots {
+            // Generated roots are all test data; real roots use their test split.
+            let videos = if args.data.is_empty() {
+                root.ds.videos().iter().collect::<Vec<_>>()
+            } else {
+                root.ds.split_videos(Split::Test)
+            };
+            if videos.is_empty() {
+                bail!("{}: no test videos", root.ds.root().display());
+            }
+            for &noise in &args.noise {
+                for &keep in &args.frame_keep {
+                    let mut opts = TrackOptions {
+                        noise_level: noise,
+                        frame_keep: keep,
+                        max_refine_mesh_step: usize::from(noise > 0),
+                        gt: if args.exact_gt {
+                            GtCorrespondence::Exact
+                        } else {
+                            GtCorrespondence::NearestNocs
+                        },
+                        seed: args.seed,
+                        ..TrackOptions::default()
+                    };
+                    if let Some(s) = tracker.sizes() {
+                        opts = opts.with_sizes(s);
+                    } else {
+                        opts.num_points = 1000;
+                        opts.num_mesh_queries = 2000;
+                        opts.voxel_size = 0.005;
+                    }
+                    let bar = ProgressBar::new(videos.len() as u64);
+                    bar.set_style(ProgressStyle::with_template(
+                        "{prefix} [{bar:25}] {pos}/{len} videos {elapsed_precise}",
+                    )?);
+                    bar.set_prefix(format!(
+                        "{name} {} {} noise {noise} keep {keep}",
+                        root.category.slug(),
+                        root.task
+                    ));
+                    let mut records = Vec::new();
+                    let mut used = 0;
+                    for v in &videos {
+                        match track_video(&root.ds, v, tracker.as_mut(), &opts) {
+                            Ok(run) => {
+                                records.extend(run.records);
+                                used += 1;
+                            }
+                            Err(e) => bar.println(format!("skipping video {}: {e}", v.video_id)),
+                        }
+                        bar.inc(1);
+                    }
+                    bar.finish_and_clear();
+                    if records.is_empty() {
+                        bail!(
+                            "{name}: no video of {} could be tracked",
+                            root.ds.root().display()
+                        );
+                    }
+                    let s = Report::new(records).summary;
+                    let acc = |k: &str| s.accuracy.get(k).copied().unwrap_or(f64::NAN);
+                    rows.push(json!({
+                        "model": name,
+                        "category": root.category.slug(),
+                        "task": root.task.to_string(),
+                        "videos": used,
+                        "frames": s.frames,
+                        "D_nocs": s.d_nocs_cm,
+                        "D_chamf_cm": s.d_chamf_cm,
+                        "D_corr_cm": s.d_corr_cm,
+                        "A_3cm": acc("A@3cm"),
+                        "A_5cm": acc("A@5cm"),
+                        "A_8cm": acc("A@8cm"),
+                        "A_10cm": acc("A@10cm"),
+                        "A_15cm": acc("A@15cm"),
+                        "projection": Value::Null,
+                        "deformation": Value::Null,
+                        "noise": noise,
+                        "frame_keep": keep,
+                        "gt": opts.gt,
+                    }));
+                }
+            }
+        }
+    }
+    std::fs::create_dir_all(&args.out)?;
+    std::fs::write(
+        args.out.join("results.json"),
+        serde_json::to_string_pretty(&rows)? + "\n",
+    )?;
+    let md = tables(&rows);
+    std::fs::write(args.out.join("results.md"), &md)?;
+    println!("{md}");
+    println!("wrote {}/results.json and results.md", args.out.display());
+    Ok(())
+}
+
+fn num(r: &Value, k: &str) -> f64 {
+    r.get(k).and_then(Value::as_f64).unwrap_or(f64::NAN)
+}
+
+/// Table 1 (per category: folding A_3cm, A_5cm, D_corr, D_chamf, D_nocs; flattening A_5cm, A_10cm, D_corr,
+/// D_chamf, D_nocs) at noise 0 / keep 1, and Table 4 (D_nocs per noise level and frame-keep ratio).
+fn tables(rows: &[Value]) -> String {
+    let mut md = String::from(
+        "D_* in cm (D_nocs through the category's canonical box); A_* = fraction of frames with D_corr ≤ the threshold.\n\n",
+    );
+    md += "| category | model | fold A_3cm | fold A_5cm | fold D_corr | fold D_chamf | fold D_nocs | flat A_5cm | flat A_10cm | flat D_corr | flat D_chamf | flat D_nocs |\n";
+    md += "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n";
+    let base = |r: &&Value| num(r, "noise") == 0.0 && num(r, "frame_keep") == 1.0;
+    let mut keys: Vec<(String, String)> = rows
+        .iter()
+        .filter(base)
+        .map(|r| {
+            (
+                r["category"].as_str().unwrap_or("").to_string(),
+                r["model"].as_str().unwrap_or("").to_string(),
+            )
+        })
+        .collect();
+    keys.dedup();
+    for (c, m) in &keys {
+        let find = |t: &str| {
+            rows.iter()
+                .filter(base)
+                .find(|r| r["category"] == c.as_str() && r["model"] == m.as_str() && r["task"] == t)
+        };
+        let cell = |r: Option<&Value>, k: &str, pct: bool| match r {
+            Some(r) if pct => format!("{:.1} %", 100.0 * num(r, k)),
+            Some(r) => format!("{:.2}", num(r, k)),
+            None => "—".into(),
+        };
+        let (f, l) = (find("folding"), find("flattening"));
+        md += &format!(
+            "| {c} | {m} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            cell(f, "A_3cm", true),
+            cell(f, "A_5cm", true),
+            cell(f, "D_corr_cm", false),
+            cell(f, "D_chamf_cm", false),
+            cell(f, "D_nocs", false),
+            cell(l, "A_5cm", true),
+            cell(l, "A_10cm", true),
+            cell(l, "D_corr_cm", false),
+            cell(l, "D_chamf_cm", false),
+            cell(l, "D_nocs", false),
+        );
+    }
+    let settings: Vec<(f64, f64)> = {
+        let mut s: Vec<(f64, f64)> = rows
+            .iter()
+            .map(|r| (num(r, "noise"), num(r, "frame_keep")))
+            .collect();
+        s.sort_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
+        s.dedup();
+        s
+    };
+    if settings.len() > 1 {
+        md += "\nRobustness (Table 4): D_nocs (cm) per first-frame noise level and frame-keep ratio.\n\n";
+        md += "| model | category | task | noise | frame keep | D_nocs | D_corr |\n| --- | --- | --- | --- | --- | --- | --- |\n";
+        for r in rows {
+            md += &format!(
+                "| {} | {} | {} | {} | {} | {:.2} | {:.2} |\n",
+                r["model"].as_str().unwrap_or(""),
+                r["category"].as_str().unwrap_or(""),
+                r["task"].as_str().unwrap_or(""),
+                num(r, "noise"),
+                num(r, "frame_keep"),
+                num(r, "D_nocs"),
+                num(r, "D_corr_cm")
+            );
+        }
+    }
+    md
+}

@@ -1,10 +1,18 @@
 //! Geometry on the CPU side: nearest neighbours ([`knn`]), triangle meshes, mesh IO (OBJ, PLY), welding, manifold checks, and the
-//! point–triangle / ray–triangle queries the synthetic data generator and its tests use.
+//! point–triangle / ray–triangle queries the synthetic data generator and its tests use; and GaPT-DAR's geometric
+//! blocks: projection planes ([`plane`]), their supervision ([`gt_plane`]), the voting heads' aggregation and
+//! losses ([`voting`]), the eq. (3) pre-alignment ([`prealign`]) and the TPS warp ([`tps`]). `docs/gaptdar.md`
+//! records the decisions behind them.
 //!
 //! Positions are `[f32; 3]` in metres; faces are `[u32; 3]` vertex indices.
 
+pub mod gt_plane;
 pub mod io;
 pub mod knn;
+pub mod plane;
+pub mod prealign;
+pub mod tps;
+pub mod voting;
 
 use std::collections::HashMap;
 

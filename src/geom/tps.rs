@@ -1,0 +1,162 @@
+//! The 2-D thin-plate-spline warp `T(S′_m | θ)` of GaPT-DAR §4.3: `g × g` control points on a regular grid over
+//! [−1, 1]², moved by the offsets `θ` (B, g², 2); every other point follows the thin-plate spline that
+//! interpolates the control points.
+//!
+//! The TPS system `L = [[K, P], [Pᵀ, 0]]` (`K_ij = U(‖c_i − c_j‖)`, `P_i = [1, x_i, y_i]`) depends only on the grid,
+//! so its inverse is computed once (f64, nalgebra) in [`Tps::new`]; [`Tps::warp`] is then two matrix products and
+//! the kernel evaluation, all candle ops, differentiable with respect to `θ` and the points. Decisions (kernel
+//! form, the identity part, the `U(0)` guard): `docs/gaptdar.md`, "TPS warp".
+//!
+//! ```
+//! use candle_core::{DType, Device, Tensor};
+//! use gaptdar::geom::tps::Tps;
+//! let tps = Tps::new(3).unwrap();
+//! let points = Tensor::new(&[[[0.3f32, -0.7], [0.0, 0.0]]], &Device::Cpu).unwrap();   // (B, M, 2)
+//! let theta = Tensor::zeros((1, 9, 2), DType::F32, &Device::Cpu).unwrap();           // (B, g², 2)
+//! // zero offsets: the identity
+//! assert_eq!(tps.warp(&points, &theta).unwrap().to_vec3::<f32>().unwrap(), points.to_vec3::<f32>().unwrap());
+//! ```
+
+use candle_core::{Device, Tensor};
+use nalgebra::DMatrix;
+
+use crate::{Error, Result};
+
+/// Added to `r²` inside the logarithm of the kernel so that `U(0) = 0 · ln(1e-20) = 0` with a finite
+/// derivative; below f32 resolution for any `r² > 1e-13`, so the kernel is unchanged elsewhere.
+pub const KERNEL_EPS: f64 = 1e-20;
+
+/// The TPS kernel on squared distances, `U = r² · ln r²` (= 2 r² ln r, the factor absorbed by the weights), with
+/// `U(0) = 0`.
+pub fn kernel(r2: f64) -> f64 {
+    if r2 <= 0.0 {
+        0.0
+    } else {
+        r2 * r2.ln()
+    }
+}
+
+/// A thin-plate-spline warp over a fixed `g × g` control grid.
+#[derive(Debug, Clone)]
+pub struct Tps {
+    grid: usize,
+    /// Control points, row-major over the grid: index `i·g + j` is `(x_j, y_i)`, `x_j = −1 + 2j/(g − 1)`.
+    control: Vec<[f64; 2]>,
+    /// (g² + 3, g²): the first g² columns of `L⁻¹` (the right-hand side is `[targets; 0]`).
+    solve: Tensor,
+    /// (g², 2) control points as a tensor.
+    control_t: Tensor,
+}
+
+impl Tps {
+    /// A TPS on a `grid × grid` control grid over [−1, 1]² (`grid ≥ 2`). Inverts the (g² + 3)² system once.
+    pub fn new(grid: usize) -> Result<Self> {
+        if grid < 2 {
+            return Err(Error::Config(format!(
+                "TPS grid {grid}: need at least 2 × 2 control points"
+            )));
+        }
+        let n = grid * grid;
+        let step = 2.0 / (grid - 1) as f64;
+        let control: Vec<[f64; 2]> = (0..n)
+            .map(|k| {
+                [
+                    -1.0 + step * (k % grid) as f64,
+                    -1.0 + step * (k / grid) as f64,
+                ]
+            })
+            .collect();
+        let mut l = DMatrix::<f64>::zeros(n + 3, n + 3);
+        for i in 0..n {
+            for j in 0..n {
+                let (dx, dy) = (control[i][0] - control[j][0], control[i][1] - control[j][1]);
+                l[(i, j)] = kernel(dx * dx + dy * dy);
+            }
+            let p = [1.0, control[i][0], control[i][1]];
+            for k in 0..3 {
+                l[(i, n + k)] = p[k];
+                l[(n + k, i)] = p[k];
+            }
+        }
+        let inv = l
+            .try_inverse()
+            .ok_or_else(|| Error::Config(format!("TPS system of grid {grid} is singular")))?;
+        // (g² + 3, g²), row-major
+        let cols: Vec<f64> = (0..n + 3)
+            .flat_map(|r| (0..n).map(move |c| (r, c)))
+            .map(|(r, c)| inv[(r, c)])
+            .collect();
+        let solve = Tensor::from_vec(cols, (n + 3, n), &Device::Cpu)?;
+        let control_t = Tensor::from_vec(
+            control.iter().flatten().copied().collect::<Vec<f64>>(),
+            (n, 2),
+            &Device::Cpu,
+        )?;
+        Ok(Tps {
+            grid,
+            control,
+            solve,
+            control_t,
+        })
+    }
+
+    /// `g`, the control grid's side.
+    pub fn grid(&self) -> usize {
+        self.grid
+    }
+
+    /// The `g²` control points, row-major (`i·g + j` is column `j`, row `i`; x varies fastest).
+    pub fn control_points(&self) -> &[[f64; 2]] {
+        &self.control
+    }
+
+    /// Warps `points` (B, M, 2) by control-point offsets `theta` (B, g², 2): the TPS that maps control point
+    /// `c_i` to `c_i + θ_i`, evaluated at every point, (B, M, 2). Computed as `x + Φ(x) · L⁻¹[:, :g²] · θ` with
+    /// `Φ(x) = [U(‖x − c_i‖)…, 1, x, y]`: the TPS of the identity targets is the identity (it reproduces affine
+    /// maps), so only the displacement is interpolated, and `θ = 0` is exactly the identity.
+    pub fn warp(&self, points: &Tensor, theta: &Tensor) -> Result<Tensor> {
+        let n = self.grid * self.grid;
+        let (b, _, two) = points.dims3()?;
+        if two != 2 || theta.dims() != [b, n, 2] || theta.dtype() != points.dtype() {
+            return Err(Error::invalid(format!(
+                "TPS warp: points {:?} ({:?}) and theta {:?} ({:?}) must be (B, M, 2) and (B, {n}, 2) of one dtype",
+                points.dims(),
+                points.dtype(),
+                theta.dims(),
+                theta.dtype()
+            )));
+        }
+        let (dev, dt) = (points.device(), points.dtype());
+        let solve = self.solve.to_dtype(dt)?.to_device(dev)?;
+        // coefficients of the displacement per batch: (g² + 3, g²) · (g², B·2) -> (g² + 3, B·2)
+        let theta_cols = theta.transpose(0, 1)?.contiguous()?.reshape((n, b * 2))?;
+        // (g² + 3, B·2) -> (g² + 3, B, 2) -> (B, g² + 3, 2)
+        let coeffs = solve
+            .matmul(&theta_cols)?
+            .reshape((n + 3, b, 2))?
+            .transpose(0, 1)?
+            .contiguous()?;
+        let phi = self.features(points)?;
+        // (B, M, g² + 3) · (B, g² + 3, 2) -> (B, M, 2)
+        Ok((points + phi.matmul(&coeffs)?)?)
+    }
+
+    /// `Φ(x)` (B, M, g² + 3): the kernel to every control point, then `[1, x, y]`.
+    fn features(&self, points: &Tensor) -> Result<Tensor> {
+        let n = self.grid * self.grid;
+        let (b, m, _) = points.dims3()?;
+        let (dev, dt) = (points.device(), points.dtype());
+        let control = self.control_t.to_dtype(dt)?.to_device(dev)?;
+        // (B, M, 1) − (1, 1, g²) -> (B, M, g²) per axis; the broadcast of the points is along the last axis
+        let axis = |k: usize| -> Result<Tensor> {
+            let x = points.narrow(2, k, 1)?;
+            let c = control.narrow(1, k, 1)?.reshape((1, 1, n))?;
+            Ok(x.broadcast_sub(&c)?)
+        };
+        let r2 = (axis(0)?.sqr()? + axis(1)?.sqr()?)?;
+        // U = r² ln(r² + ε): 0 at r = 0 with derivative ln ε (finite), times ∂r²/∂x = 0 there (docs/gaptdar.md, "TPS warp")
+        let u = (&r2 * (&r2 + KERNEL_EPS)?.log()?)?;
+        let ones = Tensor::ones((b, m, 1), dt, dev)?;
+        Ok(Tensor::cat(&[&u, &ones, points], 2)?)
+    }
+}

@@ -1,0 +1,222 @@
+//! The TPS warp of `gaptdar::geom::tps`: identity at θ = 0, exact affine reproduction, interpolation of the
+//! control points, agreement with a per-sample TPS solve written out naively, and f64 finite-difference
+//! gradients with respect to θ and the points (also at a point on a control point, where U(0) is hit).
+
+mod nn_common;
+
+use candle_core::{DType, Device, Tensor};
+use gaptdar::geom::tps::{kernel, Tps};
+use nalgebra::{DMatrix, DVector};
+use nn_common::{flat, grad_check, rand_t, rand_vec, rng, var};
+
+fn tensor(v: Vec<f64>, shape: &[usize]) -> Tensor {
+    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+}
+
+/// Points spread over and slightly beyond [−1, 1]², including control points of a 4 × 4 grid exactly.
+fn test_points(seed: u64, b: usize, m: usize) -> Tensor {
+    let mut r = rng(seed);
+    let mut v: Vec<f64> = rand_vec(&mut r, b * m * 2)
+        .iter()
+        .map(|x| 1.2 * x)
+        .collect();
+    v[0] = -1.0;
+    v[1] = -1.0;
+    v[2] = 1.0 / 3.0;
+    v[3] = 1.0;
+    tensor(v, &[b, m, 2])
+}
+
+#[test]
+fn zero_offsets_are_the_identity() {
+    for g in [2, 4, 6] {
+        let tps = Tps::new(g).unwrap();
+        let p = test_points(1, 2, 50);
+        let theta = Tensor::zeros((2, g * g, 2), DType::F64, &Device::Cpu).unwrap();
+        let out = tps.warp(&p, &theta).unwrap();
+        assert_eq!(flat(&out), flat(&p), "g = {g}");
+        let p32 = p.to_dtype(DType::F32).unwrap();
+        let out32 = tps
+            .warp(&p32, &theta.to_dtype(DType::F32).unwrap())
+            .unwrap();
+        assert_eq!(flat(&out32), flat(&p32), "g = {g}, f32");
+    }
+}
+
+#[test]
+fn affine_offsets_reproduce_the_affine_map() {
+    let g = 5;
+    let tps = Tps::new(g).unwrap();
+    let (a, t) = ([[1.3, -0.4], [0.25, 0.8]], [0.1, -0.35]);
+    let affine = |p: [f64; 2]| {
+        [
+            a[0][0] * p[0] + a[0][1] * p[1] + t[0],
+            a[1][0] * p[0] + a[1][1] * p[1] + t[1],
+        ]
+    };
+    // θ_i = A c_i + t − c_i, for two batch elements (the second one the identity)
+    let mut theta = Vec::new();
+    for c in tps.control_points() {
+        let q = affine(*c);
+        theta.extend([q[0] - c[0], q[1] - c[1]]);
+    }
+    theta.extend(vec![0.0; g * g * 2]);
+    let theta = tensor(theta, &[2, g * g, 2]);
+    let p = test_points(2, 2, 200);
+    let out = flat(&tps.warp(&p, &theta).unwrap());
+    let inp = flat(&p);
+    for i in 0..200 {
+        let want = affine([inp[2 * i], inp[2 * i + 1]]);
+        for k in 0..2 {
+            assert!(
+                (out[2 * i + k] - want[k]).abs() < 1e-10,
+                "point {i}: {} vs {}",
+                out[2 * i + k],
+                want[k]
+            );
+        }
+        // second batch element: identity
+        let j = 200 + i;
+        assert!((out[2 * j] - inp[2 * j]).abs() < 1e-12);
+    }
+    // f32: the same to f32 precision
+    let out32 = flat(
+        &tps.warp(
+            &p.to_dtype(DType::F32).unwrap(),
+            &theta.to_dtype(DType::F32).unwrap(),
+        )
+        .unwrap(),
+    );
+    for i in 0..200 {
+        let want = affine([inp[2 * i], inp[2 * i + 1]]);
+        for k in 0..2 {
+            assert!((out32[2 * i + k] - want[k]).abs() < 2e-5);
+        }
+    }
+}
+
+/// Solves the TPS for targets `c_i + θ_i` from scratch (LU of L, kernel in plain loops) and evaluates it.
+fn naive_tps(g: usize, theta: &[f64], points: &[f64]) -> Vec<f64> {
+    let n = g * g;
+    let step = 2.0 / (g - 1) as f64;
+    let c: Vec<[f64; 2]> = (0..n)
+        .map(|k| [-1.0 + step * (k % g) as f64, -1.0 + step * (k / g) as f64])
+        .collect();
+    let mut l = DMatrix::<f64>::zeros(n + 3, n + 3);
+    for i in 0..n {
+        for j in 0..n {
+            let d2 = (c[i][0] - c[j][0]).powi(2) + (c[i][1] - c[j][1]).powi(2);
+            l[(i, j)] = if d2 == 0.0 { 0.0 } else { d2 * d2.ln() };
+        }
+        for (k, v) in [1.0, c[i][0], c[i][1]].into_iter().enumerate() {
+            l[(i, n + k)] = v;
+            l[(n + k, i)] = v;
+        }
+    }
+    let lu = l.lu();
+    let coef: Vec<DVector<f64>> = (0..2)
+        .map(|axis| {
+            let rhs = DVector::from_fn(n + 3, |i, _| {
+                if i < n {
+                    c[i][axis] + theta[2 * i + axis]
+                } else {
+                    0.0
+                }
+            });
+            lu.solve(&rhs).unwrap()
+        })
+        .collect();
+    points
+        .chunks(2)
+        .flat_map(|p| {
+            (0..2)
+                .map(|axis| {
+                    let w = &coef[axis];
+                    let mut f = w[n] + w[n + 1] * p[0] + w[n + 2] * p[1];
+                    for i in 0..n {
+                        f += w[i] * kernel((p[0] - c[i][0]).powi(2) + (p[1] - c[i][1]).powi(2));
+                    }
+                    f
+                })
+                .collect::<Vec<_>>()
+        })
+        .collect()
+}
+
+#[test]
+fn matches_a_naive_tps_solve_and_interpolates_the_controls() {
+    let g = 4;
+    let tps = Tps::new(g).unwrap();
+    let mut r = rng(3);
+    let theta_v: Vec<f64> = rand_vec(&mut r, 2 * g * g * 2)
+        .iter()
+        .map(|x| 0.3 * x)
+        .collect();
+    let theta = tensor(theta_v.clone(), &[2, g * g, 2]);
+    let p = test_points(4, 2, 64);
+    let out = flat(&tps.warp(&p, &theta).unwrap());
+    let inp = flat(&p);
+    for bi in 0..2 {
+        let th = &theta_v[bi * g * g * 2..(bi + 1) * g * g * 2];
+        let want = naive_tps(g, th, &inp[bi * 128..(bi + 1) * 128]);
+        for (k, w) in want.iter().enumerate() {
+            let got = out[bi * 128 + k];
+            assert!(
+                (got - w).abs() < 1e-10,
+                "batch {bi}, entry {k}: {got} vs {w}"
+            );
+        }
+    }
+    // at the control points themselves the warp hits c_i + θ_i
+    let controls: Vec<f64> = tps.control_points().iter().flatten().copied().collect();
+    let cp = tensor(
+        [controls.clone(), controls.clone()].concat(),
+        &[2, g * g, 2],
+    );
+    let at = flat(&tps.warp(&cp, &theta).unwrap());
+    for (k, v) in at.iter().enumerate() {
+        let want = controls[k % (g * g * 2)] + theta_v[k];
+        assert!((v - want).abs() < 1e-10, "control entry {k}: {v} vs {want}");
+    }
+}
+
+#[test]
+fn gradients_match_finite_differences() {
+    let g = 3;
+    let tps = Tps::new(g).unwrap();
+    let mut r = rng(5);
+    let theta = var((rand_t(&mut r, &[2, g * g, 2], DType::F64) * 0.3).unwrap());
+    let mut pts = flat(&test_points(6, 2, 12));
+    // one query exactly on a control point (U(0) and its derivative)
+    pts[2] = 0.0;
+    pts[3] = 0.0;
+    let points = var(tensor(pts, &[2, 12, 2]));
+    let f = || tps.warp(points.as_tensor(), theta.as_tensor()).unwrap();
+    let err = grad_check(&[theta.clone(), points.clone()], &f, 60, 7);
+    assert!(err < 1e-5, "worst relative FD error {err}");
+    // no NaN anywhere in the gradient at the coincident point
+    let loss = f().sqr().unwrap().sum_all().unwrap();
+    let grads = loss.backward().unwrap();
+    let gp = flat(grads.get(points.as_tensor()).unwrap());
+    assert!(gp.iter().all(|v| v.is_finite()));
+}
+
+#[test]
+fn rejects_bad_shapes() {
+    assert!(Tps::new(1).is_err());
+    let tps = Tps::new(3).unwrap();
+    let p = Tensor::zeros((1, 4, 2), DType::F32, &Device::Cpu).unwrap();
+    let wrong_count = Tensor::zeros((1, 8, 2), DType::F32, &Device::Cpu).unwrap();
+    let wrong_batch = Tensor::zeros((2, 9, 2), DType::F32, &Device::Cpu).unwrap();
+    let wrong_dtype = Tensor::zeros((1, 9, 2), DType::F64, &Device::Cpu).unwrap();
+    for theta in [&wrong_count, &wrong_batch, &wrong_dtype] {
+        assert!(tps.warp(&p, theta).is_err());
+    }
+    let p3 = Tensor::zeros((1, 4, 3), DType::F32, &Device::Cpu).unwrap();
+    assert!(tps
+        .warp(
+            &p3,
+            &Tensor::zeros((1, 9, 2), DType::F32, &Device::Cpu).unwrap()
+        )
+        .is_err());
+}

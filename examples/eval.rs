@@ -16,8 +16,9 @@ use candle_core::Device;
 use clap::Parser;
 use gaptdar::data::{Category, Dataset, Split, Task};
 use gaptdar::metrics::Report;
+use gaptdar::models::gaptdar::{Deformation, GaptDar, Projection};
 use gaptdar::models::load_tracker;
-use gaptdar::track::{track_video, GtCorrespondence, TrackOptions};
+use gaptdar::track::{track_video, GtCorrespondence, PoseTracker, TrackOptions};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{json, Value};
 use std::path::PathBuf;
@@ -56,6 +57,10 @@ struct Args {
     /// Frame-keep ratios, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "1")]
     frame_keep: Vec<f64>,
+    /// GaPT-DAR ablation on each gaptdar checkpoint: `projection` (voting, svd, xoz; paper Table 2) or
+    /// `deformation` (tps2d, direct3d; Fig. 4). Other models are evaluated once.
+    #[arg(long)]
+    ablation: Option<String>,
     /// Score against exact correspondences instead of the nearest-GT-NOCS protocol.
     #[arg(long)]
     exact_gt: bool,
@@ -125,8 +130,18 @@ fn main() -> Result<()> {
     let device = Device::Cpu;
     let roots = roots(&args)?;
     let mut rows: Vec<Value> = Vec::new();
+    let mut variants: Vec<Variant> = Vec::new();
     for name in &args.models {
-        let mut tracker = load_tracker(name, &device).with_context(|| format!("model {name}"))?;
+        variants.extend(variants_of(name, args.ablation.as_deref(), &device)?);
+    }
+    for Variant {
+        name,
+        projection,
+        deformation,
+        mut tracker,
+    } in variants
+    {
+        let name = &name;
         for root in &roots {
             // Generated roots are all test data; real roots use their test split.
             let videos = if args.data.is_empty() {
@@ -202,8 +217,8 @@ fn main() -> Result<()> {
                         "A_8cm": acc("A@8cm"),
                         "A_10cm": acc("A@10cm"),
                         "A_15cm": acc("A@15cm"),
-                        "projection": Value::Null,
-                        "deformation": Value::Null,
+                        "projection": projection,
+                        "deformation": deformation,
                         "noise": noise,
                         "frame_keep": keep,
                         "gt": opts.gt,
@@ -224,6 +239,52 @@ fn main() -> Result<()> {
     Ok(())
 }
 
+/// One tracker to evaluate, with its ablation switches (GaPT-DAR only).
+struct Variant {
+    name: String,
+    projection: Option<Projection>,
+    deformation: Option<Deformation>,
+    tracker: Box<dyn PoseTracker>,
+}
+
+fn variants_of(name: &str, ablation: Option<&str>, device: &Device) -> Result<Vec<Variant>> {
+    let is_gaptdar = name != "nn-propagation"
+        && gaptdar::hub::resolve(name)
+            .and_then(|c| c.model_name())
+            .is_ok_and(|m| m == gaptdar::models::gaptdar::MODEL_NAME);
+    if !is_gaptdar {
+        return Ok(vec![Variant {
+            name: name.into(),
+            projection: None,
+            deformation: None,
+            tracker: load_tracker(name, device).with_context(|| format!("model {name}"))?,
+        }]);
+    }
+    let base = GaptDar::from_pretrained(name, device)?;
+    let (p0, d0) = (base.config().projection, base.config().deformation);
+    let arms: Vec<(Projection, Deformation)> = match ablation {
+        None => vec![(p0, d0)],
+        Some("projection") => [Projection::Voting, Projection::Svd, Projection::Xoz]
+            .into_iter()
+            .map(|p| (p, d0))
+            .collect(),
+        Some("deformation") => [Deformation::Tps2d, Deformation::Direct3d]
+            .into_iter()
+            .map(|d| (p0, d))
+            .collect(),
+        Some(a) => bail!("unknown ablation {a:?} (projection or deformation)"),
+    };
+    Ok(arms
+        .into_iter()
+        .map(|(p, d)| Variant {
+            name: name.into(),
+            projection: Some(p),
+            deformation: Some(d),
+            tracker: Box::new(base.clone().with_ablation(p, d)),
+        })
+        .collect())
+}
+
 fn num(r: &Value, k: &str) -> f64 {
     r.get(k).and_then(Value::as_f64).unwrap_or(f64::NAN)
 }
@@ -237,22 +298,24 @@ fn tables(rows: &[Value]) -> String {
     md += "| category | model | fold A_3cm | fold A_5cm | fold D_corr | fold D_chamf | fold D_nocs | flat A_5cm | flat A_10cm | flat D_corr | flat D_chamf | flat D_nocs |\n";
     md += "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n";
     let base = |r: &&Value| num(r, "noise") == 0.0 && num(r, "frame_keep") == 1.0;
+    let label = |r: &Value| -> String {
+        let m = r["model"].as_str().unwrap_or("").to_string();
+        match (r["projection"].as_str(), r["deformation"].as_str()) {
+            (Some(p), Some(d)) => format!("{m} ({p}, {d})"),
+            _ => m,
+        }
+    };
     let mut keys: Vec<(String, String)> = rows
         .iter()
         .filter(base)
-        .map(|r| {
-            (
-                r["category"].as_str().unwrap_or("").to_string(),
-                r["model"].as_str().unwrap_or("").to_string(),
-            )
-        })
+        .map(|r| (r["category"].as_str().unwrap_or("").to_string(), label(r)))
         .collect();
     keys.dedup();
     for (c, m) in &keys {
         let find = |t: &str| {
             rows.iter()
                 .filter(base)
-                .find(|r| r["category"] == c.as_str() && r["model"] == m.as_str() && r["task"] == t)
+                .find(|r| r["category"] == c.as_str() && label(r) == *m && r["task"] == t)
         };
         let cell = |r: Option<&Value>, k: &str, pct: bool| match r {
             Some(r) if pct => format!("{:.1} %", 100.0 * num(r, k)),
@@ -289,7 +352,7 @@ fn tables(rows: &[Value]) -> String {
         for r in rows {
             md += &format!(
                 "| {} | {} | {} | {} | {} | {:.2} | {:.2} |\n",
-                r["model"].as_str().unwrap_or(""),
+                label(r),
                 r["category"].as_str().unwrap_or(""),
                 r["task"].as_str().unwrap_or(""),
                 num(r, "noise"),

@@ -200,7 +200,10 @@ fn main() -> Result<()> {
     let cam = viz::overview_camera(&run.frames[0].gt_mesh_points)?;
     let mut panels = Vec::new();
     for (i, f) in run.frames.iter().enumerate() {
-        let img = viz::frame_panels(f, &cam);
+        let mut img = viz::frame_panels(f, &cam);
+        if let Some(view) = &f.prediction.plane_view {
+            img = viz::beside(&img, &viz::plane_panel(view, &f.mesh_nocs));
+        }
         viz::save_png(&img, &args.out.join(format!("frame_{i:03}.png")))?;
         let cols: Vec<[u8; 3]> = f.mesh_nocs.iter().map(|&n| viz::nocs_color(n)).collect();
         viz::write_ply_points(

@@ -12,8 +12,11 @@ use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
 use clap::Parser;
 use gaptdar::data::{Dataset, Split};
-use gaptdar::models::garmenttracking::{Config, GarmentTracking};
+use gaptdar::models::gaptdar::GaptDar;
+use gaptdar::models::garmenttracking::{Config, FusionConfig, GarmentTracking};
+use gaptdar::track::PoseTracker;
 use gaptdar::track::{track_video, GtCorrespondence, TrackOptions};
+use gaptdar::train::Trainable;
 use gaptdar::train::{model_card, train, CardInfo, TrainOptions};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
@@ -72,26 +75,71 @@ struct Args {
     eval_videos: usize,
 }
 
+/// What the trainer needs of a model of the zoo.
+trait Zoo: Trainable + PoseTracker + Clone + Sized {
+    type Cfg: serde::Serialize + serde::de::DeserializeOwned + PartialEq + Clone;
+    const NAME: &'static str;
+    fn preset(name: &str) -> Result<Self::Cfg>;
+    fn fusion(cfg: &mut Self::Cfg) -> &mut FusionConfig;
+    fn build(cfg: &Self::Cfg, vb: VarBuilder) -> gaptdar::Result<Self>;
+}
+
+impl Zoo for GarmentTracking {
+    type Cfg = Config;
+    const NAME: &'static str = "garmenttracking";
+    fn preset(name: &str) -> Result<Config> {
+        Ok(match name {
+            "tiny" => Config::tiny(),
+            "paper" => Config::paper(),
+            p => bail!("unknown preset {p:?} (tiny or paper)"),
+        })
+    }
+    fn fusion(cfg: &mut Config) -> &mut FusionConfig {
+        &mut cfg.fusion
+    }
+    fn build(cfg: &Config, vb: VarBuilder) -> gaptdar::Result<Self> {
+        GarmentTracking::new(cfg, vb)
+    }
+}
+
+impl Zoo for GaptDar {
+    type Cfg = gaptdar::models::gaptdar::Config;
+    const NAME: &'static str = "gaptdar";
+    fn preset(name: &str) -> Result<Self::Cfg> {
+        Ok(match name {
+            "tiny" => Self::Cfg::tiny(),
+            "paper" => Self::Cfg::paper(),
+            p => bail!("unknown preset {p:?} (tiny or paper)"),
+        })
+    }
+    fn fusion(cfg: &mut Self::Cfg) -> &mut FusionConfig {
+        &mut cfg.fusion
+    }
+    fn build(cfg: &Self::Cfg, vb: VarBuilder) -> gaptdar::Result<Self> {
+        GaptDar::new(cfg, vb)
+    }
+}
+
 fn main() -> Result<()> {
     let args = Args::parse();
-    if args.model != "garmenttracking" {
-        bail!(
-            "unknown or not yet trainable model {:?} (available: garmenttracking)",
-            args.model
-        );
+    match args.model.as_str() {
+        "garmenttracking" => run::<GarmentTracking>(args),
+        "gaptdar" => run::<GaptDar>(args),
+        m => {
+            bail!("unknown or not yet trainable model {m:?} (available: garmenttracking, gaptdar)")
+        }
     }
-    let cfg = match args.preset.as_str() {
-        "tiny" => Config::tiny(),
-        "paper" => Config::paper(),
-        p => bail!("unknown preset {p:?} (tiny or paper)"),
-    };
-    let mut cfg = cfg;
+}
+
+fn run<M: Zoo>(args: Args) -> Result<()> {
+    let mut cfg = M::preset(&args.preset)?;
     if let Some(t) = args.attention_temperature {
-        cfg.fusion.attention_temperature = t;
+        M::fusion(&mut cfg).attention_temperature = t;
     }
     if let Some(p) = args.search_nocs_prior {
-        cfg.fusion.search_nocs_prior = p;
+        M::fusion(&mut cfg).search_nocs_prior = p;
     }
+    let fusion = M::fusion(&mut cfg).clone();
     let roots: Vec<Dataset> = args
         .data
         .iter()
@@ -108,10 +156,10 @@ fn main() -> Result<()> {
     }
     let device = Device::Cpu;
     let varmap = VarMap::new();
-    let model = GarmentTracking::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &device))?;
+    let model = M::build(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &device))?;
     if let Some(r) = &args.resume {
         let ck = gaptdar::hub::resolve(r)?;
-        let stored: Config = ck.config("garmenttracking")?;
+        let stored: M::Cfg = ck.config(M::NAME)?;
         if stored != cfg {
             bail!(
                 "--resume {r}: its config differs from preset {}",
@@ -169,9 +217,9 @@ fn main() -> Result<()> {
     // Metrics on the test split (the val split, or all videos, when the roots are too small to have one).
     let mut tracker = model.clone();
     let topts = TrackOptions {
-        num_points: cfg.fusion.num_points,
-        num_mesh_queries: cfg.fusion.num_mesh_queries,
-        voxel_size: cfg.fusion.voxel_size,
+        num_points: fusion.num_points,
+        num_mesh_queries: fusion.num_mesh_queries,
+        voxel_size: fusion.voxel_size,
         gt: GtCorrespondence::NearestNocs,
         ..TrackOptions::default()
     };
@@ -219,7 +267,7 @@ fn main() -> Result<()> {
         .collect::<Vec<_>>()
         .join(" ");
     let card = model_card(&CardInfo {
-        model: "garmenttracking",
+        model: M::NAME,
         preset: &args.preset,
         category,
         data,
@@ -230,7 +278,7 @@ fn main() -> Result<()> {
         metrics: summary.as_ref(),
         metrics_protocol: format!(
             "Tracked {videos_used} {split_used}-split video(s) from GT first-frame NOCS (noise 0), GarmentTracking's protocol (nearest GT NOCS sample), {} points, {} queries.",
-            cfg.fusion.num_points, cfg.fusion.num_mesh_queries
+            fusion.num_points, fusion.num_mesh_queries
         ),
     });
     let ck = gaptdar::hub::save(&args.out, &cfg, &varmap, &card)?;

@@ -22,7 +22,7 @@
 //!
 //! // A short synthetic Shirt folding video, written as a VR-Folding root.
 //! let mut gen = gaptdar::synth::GenConfig::new(Category::Shirt, Task::Folding);
-//! gen.frames = 4;
+//! gen.frames = 12;
 //! gen.seed = 7;
 //! let video = gaptdar::synth::generate_video(&gen, 0, None)?;
 //! let root = std::env::temp_dir().join(format!("gaptdar-doc-{}", std::process::id()));

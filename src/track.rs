@@ -82,6 +82,17 @@ pub struct Prediction {
     pub mesh_points: Vec<[f32; 3]>,
     /// Refined NOCS of the mesh queries, where the model refines them.
     pub refined_mesh_nocs: Option<Vec<[f32; 3]>>,
+    /// The 2D plane view, for models that deform in a plane (GaPT-DAR).
+    pub plane_view: Option<PlaneView>,
+}
+
+/// GaPT-DAR's projection plane for one frame, in normalised observed-plane coordinates (≈ [−1, 1]²): the
+/// observed points, the mesh queries before the TPS (their mesh-plane projection) and after it.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct PlaneView {
+    pub observed: Vec<[f32; 2]>,
+    pub mesh_before: Vec<[f32; 2]>,
+    pub mesh_after: Vec<[f32; 2]>,
 }
 
 /// A garment pose tracker: every model of the zoo implements this, and `track`, `eval` and the examples use
@@ -450,6 +461,7 @@ impl PoseTracker for NearestNeighborTracker {
             nocs,
             mesh_points,
             refined_mesh_nocs: None,
+            plane_view: None,
         })
     }
 }

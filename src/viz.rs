@@ -71,6 +71,43 @@ pub fn frame_panels(frame: &TrackedFrame, cam: &Camera) -> RgbImage {
     img
 }
 
+/// GaPT-DAR's plane view as one panel: observed points (grey), mesh queries before the TPS (light blue) and
+/// after it (coloured by their NOCS), over [−1.1, 1.1]² of the normalised observed plane.
+pub fn plane_panel(view: &crate::track::PlaneView, mesh_nocs: &[[f32; 3]]) -> RgbImage {
+    let mut img = RgbImage::from_pixel(PANEL_W, PANEL_H, Rgb([255, 255, 255]));
+    let side = PANEL_W.min(PANEL_H) as f32;
+    let (cx, cy) = (PANEL_W as f32 / 2.0, PANEL_H as f32 / 2.0);
+    let mut dot = |p: [f32; 2], c: [u8; 3]| {
+        let x = cx + p[0] / 2.2 * side;
+        let y = cy - p[1] / 2.2 * side;
+        if x >= 0.0 && y >= 0.0 && (x as u32) < PANEL_W && (y as u32) < PANEL_H {
+            img.put_pixel(x as u32, y as u32, Rgb(c));
+        }
+    };
+    for &p in &view.observed {
+        dot(p, [150, 150, 150]);
+    }
+    for &p in &view.mesh_before {
+        dot(p, [170, 200, 240]);
+    }
+    for (i, &p) in view.mesh_after.iter().enumerate() {
+        dot(p, mesh_nocs.get(i).map_or([0, 0, 0], |&n| nocs_color(n)));
+    }
+    img
+}
+
+/// Appends `right` to the right of `left` (same height).
+pub fn beside(left: &RgbImage, right: &RgbImage) -> RgbImage {
+    let mut img = RgbImage::from_pixel(
+        left.width() + right.width(),
+        left.height().max(right.height()),
+        Rgb([255, 255, 255]),
+    );
+    image::imageops::overlay(&mut img, left, 0, 0);
+    image::imageops::overlay(&mut img, right, i64::from(left.width()), 0);
+    img
+}
+
 /// Stacks images vertically (every image as wide as the first; at most `max_rows`, evenly spaced).
 pub fn contact_sheet(images: &[RgbImage], max_rows: usize) -> Result<RgbImage> {
     let first = images

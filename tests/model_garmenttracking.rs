@@ -168,7 +168,8 @@ fn search_prior_widens_the_search_embedding() {
     let w = vm.data().lock().unwrap()[name].as_tensor().dims().to_vec();
     assert_eq!(w, vec![cfg.fusion.d_model, 6]);
     // A checkpoint without the prior does not load into a model with it: the embedding is mis-shaped.
-    let plain = test_config();
+    let mut plain = test_config();
+    plain.fusion.search_nocs_prior = false;
     let vm0 = VarMap::new();
     GarmentTracking::new(
         &plain,

@@ -3,6 +3,9 @@
 
 mod nn_common;
 
+/// A named case: the variables and the function whose gradient is checked.
+type Case<'a> = (&'a str, Vec<candle_core::Var>, Box<dyn Fn() -> Tensor + 'a>);
+
 use candle_core::{DType, Tensor};
 use gaptdar::nn::ops;
 use nn_common::{flat, grad_check, rand_t, rng, var};
@@ -66,7 +69,7 @@ fn ones_products_have_fd_gradients() {
     let w = var(rand_t(&mut r, &[3], DType::F64));
     let b = var(rand_t(&mut r, &[3], DType::F64));
     let (xt, ct, gt) = (x.as_tensor(), c.as_tensor(), g.as_tensor());
-    let cases: Vec<(&str, Vec<_>, Box<dyn Fn() -> Tensor>)> = vec![
+    let cases: Vec<Case> = vec![
         (
             "add_bias",
             vec![x.clone(), c.clone()],

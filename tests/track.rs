@@ -51,6 +51,7 @@ impl PoseTracker for Recorder {
                     .map(|q| [q[0] + 0.01, q[1], q[2]])
                     .collect(),
             ),
+            plane_view: None,
         };
         self.outputs.push(p.clone());
         Ok(p)

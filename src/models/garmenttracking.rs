@@ -168,6 +168,10 @@ pub struct Config {
     pub unet: UNet3DConfig,
     /// Warp decoder hidden widths.
     pub warp_hidden: [usize; 2],
+    /// Not in the released code: the warp field sees positions relative to the frame's centroid and adds it
+    /// back (docs/models.md, "Decisions"). Off in `paper()`, on in `tiny()`.
+    #[serde(default)]
+    pub warp_centered: bool,
     /// Loss weights: CE, refined CE, mesh NOCS MSE, warp MSE.
     pub loss_weights: [f64; 4],
 }
@@ -182,6 +186,7 @@ impl Config {
             volume_hidden: 256,
             unet: UNet3DConfig::paper(),
             warp_hidden: [256, 256],
+            warp_centered: false,
             loss_weights: [1.0, 1.0, 10.0, 10.0],
         }
     }
@@ -202,6 +207,7 @@ impl Config {
                 num_groups: 4,
             },
             warp_hidden: [64, 64],
+            warp_centered: true,
             loss_weights: [1.0, 1.0, 10.0, 10.0],
         }
     }
@@ -630,11 +636,33 @@ impl WarpField {
             .iter()
             .map(|p| p.map(|x| x - nocs_bin(x, d) as f32 / (d - 1) as f32))
             .collect();
+        // Not in the released code (tiny preset): positions relative to each frame's centroid, added back to the
+        // output, so the field need not learn where the garment lies on the table (docs/models.md, "Decisions").
+        let centroids: Vec<[f32; 3]> = (0..b)
+            .map(|i| {
+                let pts = &pos2[i * n..(i + 1) * n];
+                let mut c = [0f32; 3];
+                if cfg.warp_centered {
+                    for p in pts {
+                        (0..3).for_each(|k| c[k] += p[k] / n as f32);
+                    }
+                }
+                c
+            })
+            .collect();
+        let centred: Vec<[f32; 3]> = pos2
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let c = centroids[i / n];
+                [p[0] - c[0], p[1] - c[1], p[2] - c[2]]
+            })
+            .collect();
         let per_point = Tensor::cat(
             &[
                 features.clone(),
                 rows(&offsets, b, dev)?,
-                rows(pos2, b, dev)?,
+                rows(&centred, b, dev)?,
             ],
             2,
         )?;
@@ -649,7 +677,14 @@ impl WarpField {
             .map(|q| [q[2] * 2.0 - 1.0, q[1] * 2.0 - 1.0, q[0] * 2.0 - 1.0])
             .collect();
         let sampled = trilinear_sample(&volume, &rows(&grid, b, dev)?)?;
-        self.decoder.forward_t(&sampled, train)
+        let m = queries.len() / b;
+        let shift = Tensor::from_vec(
+            centroids.iter().flatten().copied().collect::<Vec<f32>>(),
+            (b, 1, 3),
+            dev,
+        )?;
+        let out = self.decoder.forward_t(&sampled, train)?;
+        Ok((out + shift.broadcast_as((b, m, 3))?.contiguous()?)?)
     }
 }
 
@@ -842,6 +877,7 @@ impl PoseTracker for GarmentTracking {
             nocs,
             mesh_points,
             refined_mesh_nocs: obs.refine_mesh.then_some(refined),
+            plane_view: None,
         })
     }
 }

@@ -2,6 +2,7 @@
 //!
 //! [`load_tracker`] builds any of them from a checkpoint, by the `"model"` field of its `config.json`.
 
+pub mod gaptdar;
 pub mod garmenttracking;
 
 use crate::track::{NearestNeighborTracker, PoseTracker};
@@ -9,7 +10,7 @@ use crate::{Error, Result};
 use candle_core::Device;
 
 /// The models [`load_tracker`] knows, plus the non-learned baseline `nn-propagation`.
-pub const MODELS: &[&str] = &["garmenttracking", "nn-propagation"];
+pub const MODELS: &[&str] = &["gaptdar", "garmenttracking", "nn-propagation"];
 
 /// A tracker from a checkpoint name or path (`hub::resolve`), or the non-learned `nn-propagation` baseline.
 ///
@@ -25,6 +26,10 @@ pub fn load_tracker(name: &str, device: &Device) -> Result<Box<dyn PoseTracker>>
     }
     let ckpt = crate::hub::resolve(name)?;
     match ckpt.model_name()?.as_str() {
+        gaptdar::MODEL_NAME => Ok(Box::new(gaptdar::GaptDar::from_pretrained(
+            &ckpt.dir.to_string_lossy(),
+            device,
+        )?)),
         garmenttracking::MODEL_NAME => Ok(Box::new(
             garmenttracking::GarmentTracking::from_pretrained(&ckpt.dir.to_string_lossy(), device)?,
         )),

@@ -1,0 +1,128 @@
+//! GaPT-DAR: a small model learns one frame pair, save → load is bit-identical, every ablation tracks through
+//! the shared loop, and bad batches get typed errors.
+
+use candle_core::{DType, Device};
+use candle_nn::{Optimizer, VarBuilder, VarMap};
+use gaptdar::data::Dataset;
+use gaptdar::models::gaptdar::{Config, Deformation, GaptDar, Projection};
+use gaptdar::track::{track_video, PoseTracker, TrackOptions};
+use gaptdar::train::{pair_batch, PairBatch, Trainable};
+use std::path::PathBuf;
+
+fn fixture() -> Dataset {
+    Dataset::open(
+        PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("../shared/fixtures/vrfolding/vr_folding_mini.zarr/Tshirt"),
+    )
+    .unwrap()
+}
+
+fn test_config() -> Config {
+    let mut c = Config::tiny();
+    c.fusion.num_points = 256;
+    c.fusion.num_mesh_queries = 256;
+    c.gt_plane_candidates = 64;
+    c.gt_plane_resolution = 32;
+    c
+}
+
+fn model(cfg: &Config) -> (GaptDar, VarMap) {
+    let vm = VarMap::new();
+    let m = GaptDar::new(cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    (m, vm)
+}
+
+#[test]
+fn overfits_one_pair_and_round_trips_through_a_checkpoint() {
+    let ds = fixture();
+    // The model's own loss (without the auxiliary direct3d head, which only serves the ablation).
+    let mut cfg = test_config();
+    cfg.aux_direct_head = false;
+    let (model, vm) = model(&cfg);
+    let batch = pair_batch(&ds, 1, model.pair_sizes(), 5, true).unwrap();
+    let mut opt = candle_nn::AdamW::new(
+        vm.all_vars(),
+        candle_nn::ParamsAdamW {
+            lr: 3e-3,
+            weight_decay: 0.0,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let l0 = model.forward_train(&batch).unwrap();
+    let first = l0.total.to_scalar::<f32>().unwrap();
+    let mut last = first;
+    for _ in 0..60 {
+        let l = model.forward_train(&batch).unwrap();
+        last = l.total.to_scalar::<f32>().unwrap();
+        opt.backward_step(&l.total).unwrap();
+    }
+    let terms = model.forward_train(&batch).unwrap().terms;
+    eprintln!("loss {first} -> {last}; {:?} -> {terms:?}", l0.terms);
+    assert!(
+        last.is_finite() && last * 10.0 < first,
+        "loss {first} -> {last}"
+    );
+    // The deformation terms themselves fall, not only the fusion stage's.
+    let get = |t: &[(&str, f32)], k: &str| t.iter().find(|x| x.0 == k).unwrap().1;
+    assert!(
+        get(&terms, "gd") < 0.5 * get(&l0.terms, "gd"),
+        "{:?} -> {terms:?}",
+        l0.terms
+    );
+
+    let dir = tempfile::tempdir().unwrap();
+    let ck = gaptdar::hub::save(dir.path(), &cfg, &vm, "card").unwrap();
+    let mut loaded = GaptDar::from_pretrained(dir.path().to_str().unwrap(), &Device::Cpu).unwrap();
+    let mut original = model.clone();
+    let opts = TrackOptions {
+        max_refine_mesh_step: 1,
+        ..TrackOptions::default()
+    }
+    .with_sizes(original.sizes().unwrap());
+    let a = track_video(&ds, &ds.videos()[0], &mut original, &opts).unwrap();
+    let b = track_video(&ds, &ds.videos()[0], &mut loaded, &opts).unwrap();
+    assert_eq!(a.records, b.records, "save → load changes the outputs");
+    // A GarmentTracking checkpoint is refused by name.
+    assert!(ck
+        .config::<gaptdar::models::garmenttracking::Config>("garmenttracking")
+        .is_err());
+}
+
+#[test]
+fn every_ablation_tracks_and_bad_batches_are_typed_errors() {
+    let ds = fixture();
+    let cfg = test_config();
+    let (base, _vm) = model(&cfg);
+    for (p, d) in [
+        (Projection::Voting, Deformation::Tps2d),
+        (Projection::Svd, Deformation::Tps2d),
+        (Projection::Xoz, Deformation::Tps2d),
+        (Projection::Voting, Deformation::Direct3d),
+    ] {
+        let mut m = base.clone().with_ablation(p, d);
+        let opts = TrackOptions::default().with_sizes(m.sizes().unwrap());
+        let run = track_video(&ds, &ds.videos()[0], &mut m, &opts).unwrap();
+        assert!(
+            run.records
+                .iter()
+                .all(|r| r.d_corr.is_finite() && r.d_nocs.is_finite()),
+            "{p:?} {d:?}"
+        );
+        assert_eq!(m.name(), "gaptdar");
+    }
+    // A batch without frame meshes (built by hand) cannot be trained on: the GT planes need them.
+    let mut b = pair_batch(&ds, 1, base.pair_sizes(), 1, false).unwrap();
+    b.meshes2.clear();
+    let e = base.forward_train(&b).unwrap_err();
+    assert!(e.to_string().contains("pair_batch"), "{e}");
+    // NaN input is refused before the network runs.
+    let mut nan = pair_batch(&ds, 1, base.pair_sizes(), 1, false).unwrap();
+    nan.pos2[3][1] = f32::NAN;
+    assert!(base
+        .forward_train(&nan)
+        .unwrap_err()
+        .to_string()
+        .contains("not finite"));
+    let _ = PairBatch::default();
+}

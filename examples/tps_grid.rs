@@ -50,8 +50,22 @@ fn main() -> Result<()> {
             let (nocs, gt) = (q.eval(&f.mesh.nocs_verts), q.eval(&f.mesh.verts));
             let fit = PreAlignment::fit(&nocs, &s.points)?;
             let aligned = fit.apply(&nocs);
-            let obs = gt_plane(&TriMesh { verts: f.mesh.verts.clone(), faces: f.mesh.faces.clone() }, &opts)?.plane;
-            let rest = gt_plane(&TriMesh { verts: f.mesh.nocs_verts.clone(), faces: f.mesh.faces.clone() }, &opts)?.plane;
+            let obs = gt_plane(
+                &TriMesh {
+                    verts: f.mesh.verts.clone(),
+                    faces: f.mesh.faces.clone(),
+                },
+                &opts,
+            )?
+            .plane;
+            let rest = gt_plane(
+                &TriMesh {
+                    verts: f.mesh.nocs_verts.clone(),
+                    faces: f.mesh.faces.clone(),
+                },
+                &opts,
+            )?
+            .plane;
             let rest = Plane::new(rest.normal(), fit.apply_point(rest.pivot()))?;
             let r = 1.05
                 * obs
@@ -59,15 +73,25 @@ fn main() -> Result<()> {
                     .iter()
                     .map(|p| (p[0] * p[0] + p[1] * p[1]).sqrt())
                     .fold(1e-3f32, f32::max);
-            let from: Vec<[f64; 2]> = rest.project(&aligned).iter().map(|p| [f64::from(p[0] / r), f64::from(p[1] / r)]).collect();
-            let to: Vec<[f64; 2]> = obs.project(&gt).iter().map(|p| [f64::from(p[0] / r), f64::from(p[1] / r)]).collect();
+            let from: Vec<[f64; 2]> = rest
+                .project(&aligned)
+                .iter()
+                .map(|p| [f64::from(p[0] / r), f64::from(p[1] / r)])
+                .collect();
+            let to: Vec<[f64; 2]> = obs
+                .project(&gt)
+                .iter()
+                .map(|p| [f64::from(p[0] / r), f64::from(p[1] / r)])
+                .collect();
             for (k, &g) in args.grids.iter().enumerate() {
                 err[k] += f64::from(r) * tps_floor(g, &from, &to)?;
             }
             pairs += 1;
         }
     }
-    println!("| grid g | control points | mean in-plane error of the best θ (cm) |\n| --- | --- | --- |");
+    println!(
+        "| grid g | control points | mean in-plane error of the best θ (cm) |\n| --- | --- | --- |"
+    );
     for (k, &g) in args.grids.iter().enumerate() {
         println!("| {g} | {} | {:.2} |", g * g, 100.0 * err[k] / pairs as f64);
     }
@@ -81,7 +105,11 @@ fn tps_floor(g: usize, from: &[[f64; 2]], to: &[[f64; 2]]) -> Result<f64> {
     let m = from.len();
     let n = g * g;
     let dev = Device::Cpu;
-    let x = Tensor::from_vec(from.iter().flatten().copied().collect::<Vec<f64>>(), (1, m, 2), &dev)?;
+    let x = Tensor::from_vec(
+        from.iter().flatten().copied().collect::<Vec<f64>>(),
+        (1, m, 2),
+        &dev,
+    )?;
     // warp(x, θ) = x + K θ per coordinate: column j of K is the x-displacement for θ = e_j on the x axis.
     let mut k = nalgebra::DMatrix::<f64>::zeros(m, n);
     for j in 0..n {

@@ -220,3 +220,51 @@ fn rejects_bad_shapes() {
         )
         .is_err());
 }
+
+#[test]
+fn affine_theta_makes_the_warp_that_affine_map() {
+    // y = A x + t with a rotation, shear and shift; θ from the fit must warp every point onto y (f32).
+    let (a, t) = ([[0.8f32, -0.5], [0.4, 1.1]], [0.1f32, -0.2]);
+    let mut r = rng(31);
+    let xs: Vec<[f32; 2]> = rand_vec(&mut r, 2 * 40)
+        .chunks(2)
+        .map(|c| [c[0] as f32 * 0.9, c[1] as f32 * 0.9])
+        .collect();
+    let map = |p: [f32; 2]| {
+        [
+            a[0][0] * p[0] + a[0][1] * p[1] + t[0],
+            a[1][0] * p[0] + a[1][1] * p[1] + t[1],
+        ]
+    };
+    let ys: Vec<[f32; 2]> = xs.iter().map(|&p| map(p)).collect();
+    let tps = Tps::new(4).unwrap();
+    let theta = tps.affine_theta(&xs, &ys, 1).unwrap();
+    let dev = Device::Cpu;
+    let pts = Tensor::from_vec(
+        xs.iter().flatten().copied().collect::<Vec<f32>>(),
+        (1, 40, 2),
+        &dev,
+    )
+    .unwrap();
+    let th = Tensor::from_vec(theta, (1, 16, 2), &dev).unwrap();
+    let w: Vec<f32> = tps
+        .warp(&pts, &th)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    for (i, y) in ys.iter().enumerate() {
+        for k in 0..2 {
+            assert!(
+                (w[2 * i + k] - y[k]).abs() < 1e-4,
+                "point {i}: {} vs {}",
+                w[2 * i + k],
+                y[k]
+            );
+        }
+    }
+    // Too few points or mismatched sets are typed errors.
+    assert!(tps.affine_theta(&xs[..2], &ys[..2], 1).is_err());
+    assert!(tps.affine_theta(&xs, &ys[1..], 1).is_err());
+}

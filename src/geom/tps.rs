@@ -160,3 +160,46 @@ impl Tps {
         Ok(Tensor::cat(&[&u, &ones, points], 2)?)
     }
 }
+
+impl Tps {
+    /// Per batch element, the least-squares affine map `y ≈ A x + t` from `from` to `to` (B·N rows each), as
+    /// control displacements θ = `A c + t − c` (B·g²·2 values, θ's layout): the TPS reproduces an affine map
+    /// exactly, so `warp(from, θ)` is that affine map. GaPT-DAR starts its θ here (docs/gaptdar.md).
+    pub fn affine_theta(&self, from: &[[f32; 2]], to: &[[f32; 2]], b: usize) -> Result<Vec<f32>> {
+        let control = &self.control;
+        if b == 0 || from.len() != to.len() || !from.len().is_multiple_of(b) || from.len() < 3 * b {
+            return Err(Error::invalid(format!(
+                "TPS affine fit: {} and {} points for {b} batch elements (at least 3 each)",
+                from.len(),
+                to.len()
+            )));
+        }
+        let n = from.len() / b;
+        let mut out = Vec::with_capacity(b * control.len() * 2);
+        for i in 0..b {
+            // Normal equations of [x, y, 1] · W = target, W (3 × 2); a small ridge keeps degenerate sets solvable.
+            let mut xtx = nalgebra::Matrix3::<f64>::identity() * 1e-6;
+            let mut xty = nalgebra::Matrix3x2::<f64>::zeros();
+            for (p, q) in from[i * n..(i + 1) * n].iter().zip(&to[i * n..(i + 1) * n]) {
+                let x = nalgebra::Vector3::new(f64::from(p[0]), f64::from(p[1]), 1.0);
+                let y = nalgebra::RowVector2::new(f64::from(q[0]), f64::from(q[1]));
+                xtx += x * x.transpose();
+                xty += x * y;
+            }
+            let w = xtx
+                .try_inverse()
+                .ok_or_else(|| Error::invalid("TPS affine initialisation: singular point set"))?
+                * xty;
+            if w.iter().any(|v| !v.is_finite()) {
+                return Err(Error::invalid("TPS affine initialisation: non-finite map"));
+            }
+            for c in control {
+                let x = nalgebra::RowVector3::new(c[0], c[1], 1.0);
+                let y = x * w;
+                out.push((y[0] - c[0]) as f32);
+                out.push((y[1] - c[1]) as f32);
+            }
+        }
+        Ok(out)
+    }
+}

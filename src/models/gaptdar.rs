@@ -600,16 +600,14 @@ impl GaptDar {
             // The observed points' NOCS, pre-aligned and projected on the mesh plane, pair each point's mesh-plane
             // position with its observed-plane one: their least-squares affine map starts θ.
             let spn = norm2(&mesh_plane.project(point_aligned)?, n)?;
-            let init = affine_theta(
-                &to_rows2(&spn)?,
-                &to_rows2(&sw2)?,
-                b,
-                self.tps.control_points(),
-            )?;
+            let init = self
+                .tps
+                .affine_theta(&to_rows2(&spn)?, &to_rows2(&sw2)?, b)?;
             theta = (theta + Tensor::from_vec(init, (b, g * g, 2), &self.device)?)?;
         }
-        let warped = self.tps.warp(&sm2, &theta)?; // (B, M, 2), normalised observed-plane coordinates
-                                                   // Depth: observed depths (cm) and warped-query features splatted on the observed plane.
+        // (B, M, 2), normalised observed-plane coordinates
+        let warped = self.tps.warp(&sm2, &theta)?;
+        // Depth: observed depths (cm) and warped-query features splatted on the observed plane.
         let (hw, dn) = (self.cfg.depth_grid, 100.0);
         let obs_vals = Tensor::cat(
             &[
@@ -911,43 +909,6 @@ fn apply_fits(
 fn to_rows2(t: &Tensor) -> Result<Vec<[f32; 2]>> {
     let v = t.flatten_all()?.to_vec1::<f32>()?;
     Ok(v.chunks_exact(2).map(|c| [c[0], c[1]]).collect())
-}
-
-/// Per batch element, the least-squares affine map `y ≈ A x + t` from `from` to `to` (B·N rows each), as TPS
-/// control displacements `A c + t − c` of the control points `c` (a TPS reproduces an affine map exactly).
-fn affine_theta(
-    from: &[[f32; 2]],
-    to: &[[f32; 2]],
-    b: usize,
-    control: &[[f64; 2]],
-) -> Result<Vec<f32>> {
-    let n = from.len() / b;
-    let mut out = Vec::with_capacity(b * control.len() * 2);
-    for i in 0..b {
-        // Normal equations of [x, y, 1] · W = target, W (3 × 2); a small ridge keeps degenerate sets solvable.
-        let mut xtx = nalgebra::Matrix3::<f64>::identity() * 1e-6;
-        let mut xty = nalgebra::Matrix3x2::<f64>::zeros();
-        for (p, q) in from[i * n..(i + 1) * n].iter().zip(&to[i * n..(i + 1) * n]) {
-            let x = nalgebra::Vector3::new(f64::from(p[0]), f64::from(p[1]), 1.0);
-            let y = nalgebra::RowVector2::new(f64::from(q[0]), f64::from(q[1]));
-            xtx += x * x.transpose();
-            xty += x * y;
-        }
-        let w = xtx
-            .try_inverse()
-            .ok_or_else(|| Error::invalid("TPS affine initialisation: singular point set"))?
-            * xty;
-        if w.iter().any(|v| !v.is_finite()) {
-            return Err(Error::invalid("TPS affine initialisation: non-finite map"));
-        }
-        for c in control {
-            let x = nalgebra::RowVector3::new(c[0], c[1], 1.0);
-            let y = x * w;
-            out.push((y[0] - c[0]) as f32);
-            out.push((y[1] - c[1]) as f32);
-        }
-    }
-    Ok(out)
 }
 
 /// Tensors of per-element planes.

@@ -202,27 +202,22 @@ fn main() -> Result<()> {
                         );
                     }
                     let s = Report::new(records).summary;
-                    let acc = |k: &str| s.accuracy.get(k).copied().unwrap_or(f64::NAN);
-                    rows.push(json!({
+                    let mut row = json!({
                         "model": name,
                         "category": root.category.slug(),
                         "task": root.task.to_string(),
                         "videos": used,
                         "frames": s.frames,
-                        "D_nocs": s.d_nocs_cm,
-                        "D_chamf_cm": s.d_chamf_cm,
-                        "D_corr_cm": s.d_corr_cm,
-                        "A_3cm": acc("A@3cm"),
-                        "A_5cm": acc("A@5cm"),
-                        "A_8cm": acc("A@8cm"),
-                        "A_10cm": acc("A@10cm"),
-                        "A_15cm": acc("A@15cm"),
                         "projection": projection,
                         "deformation": deformation,
                         "noise": noise,
                         "frame_keep": keep,
                         "gt": opts.gt,
-                    }));
+                    });
+                    if let Value::Object(m) = &mut row {
+                        m.extend(s.metric_fields());
+                    }
+                    rows.push(row);
                 }
             }
         }

@@ -171,7 +171,7 @@ fn main() -> Result<()> {
         acc("A@10cm"),
         run.fps()
     );
-    let metrics = serde_json::json!({
+    let mut metrics = serde_json::json!({
         "model": model.name(),
         "checkpoint": name,
         "category": category.slug(),
@@ -180,17 +180,12 @@ fn main() -> Result<()> {
         "frames": s.frames,
         "gt": run.gt,
         "units": {"D_nocs": "cm", "D_chamf_cm": "cm", "D_corr_cm": "cm", "A_*": "fraction of frames", "fps": "tracker steps per second"},
-        "D_nocs": s.d_nocs_cm,
-        "D_chamf_cm": s.d_chamf_cm,
-        "D_corr_cm": s.d_corr_cm,
-        "A_3cm": acc("A@3cm"),
-        "A_5cm": acc("A@5cm"),
-        "A_8cm": acc("A@8cm"),
-        "A_10cm": acc("A@10cm"),
-        "A_15cm": acc("A@15cm"),
         "fps": run.fps(),
         "records": report.records,
     });
+    if let serde_json::Value::Object(m) = &mut metrics {
+        m.extend(s.metric_fields());
+    }
     std::fs::write(
         args.out.join("metrics.json"),
         serde_json::to_string_pretty(&metrics)? + "\n",

@@ -161,6 +161,28 @@ pub fn load_weights(varmap: &VarMap, path: &Path) -> Result<()> {
     })
 }
 
+/// Builds a model from a checkpoint by name or path ([`resolve`]): parses its config (checking the `"model"`
+/// field names `model`), builds the network with `build` on fresh variables, then loads and checks the weights.
+pub fn load_model<C, M>(
+    name: &str,
+    model: &str,
+    device: &candle_core::Device,
+    build: impl FnOnce(&C, candle_nn::VarBuilder) -> Result<M>,
+) -> Result<M>
+where
+    C: serde::de::DeserializeOwned,
+{
+    let ckpt = resolve(name)?;
+    let cfg: C = ckpt.config(model)?;
+    let varmap = VarMap::new();
+    let built = build(
+        &cfg,
+        candle_nn::VarBuilder::from_varmap(&varmap, candle_core::DType::F32, device),
+    )?;
+    ckpt.load_weights(&varmap)?;
+    Ok(built)
+}
+
 /// Writes a checkpoint folder: `config.json` (pretty), `model.safetensors` (every variable), `README.md`.
 pub fn save(
     dir: &Path,

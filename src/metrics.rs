@@ -136,6 +136,27 @@ pub struct Summary {
     pub accuracy: BTreeMap<String, f64>,
 }
 
+impl Summary {
+    /// The metric keys the `track` and `eval` examples write: `D_nocs`, `D_chamf_cm`, `D_corr_cm` (cm) and
+    /// `A_<t>cm` for every threshold of [`ACCURACY_THRESHOLDS_M`] (NaN, written as JSON null, where missing).
+    pub fn metric_fields(&self) -> serde_json::Map<String, serde_json::Value> {
+        let mut m = serde_json::Map::new();
+        m.insert("D_nocs".into(), self.d_nocs_cm.into());
+        m.insert("D_chamf_cm".into(), self.d_chamf_cm.into());
+        m.insert("D_corr_cm".into(), self.d_corr_cm.into());
+        for t in ACCURACY_THRESHOLDS_M {
+            let cm = (t * 100.0).round();
+            let a = self
+                .accuracy
+                .get(&format!("A@{cm}cm"))
+                .copied()
+                .unwrap_or(f64::NAN);
+            m.insert(format!("A_{cm}cm"), a.into());
+        }
+        m
+    }
+}
+
 fn nan_mean(v: impl Iterator<Item = f64>) -> f64 {
     let (s, n) = v
         .filter(|x| !x.is_nan())

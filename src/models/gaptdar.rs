@@ -443,12 +443,9 @@ impl GaptDar {
 
     /// Loads a checkpoint by name or path (see [`crate::hub::resolve`]).
     pub fn from_pretrained(name: &str, device: &Device) -> Result<Self> {
-        let ckpt = crate::hub::resolve(name)?;
-        let cfg: Config = ckpt.config(MODEL_NAME)?;
-        let varmap = candle_nn::VarMap::new();
-        let model = Self::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, device))?;
-        ckpt.load_weights(&varmap)?;
-        Ok(model)
+        crate::hub::load_model(name, MODEL_NAME, device, |cfg: &Config, vb| {
+            Self::new(cfg, vb)
+        })
     }
 
     /// The configuration.
@@ -617,7 +614,8 @@ impl GaptDar {
             2,
         )?;
         let so = splat_bilinear(&sw2, &obs_vals, &unit, hw, hw)?;
-        let (obs_depth, _) = Splat2::mean_channel(&so, 0)?;
+        // channel 0 of the weighted mean: the observed depth
+        let obs_depth = so.mean(1e-3)?.0.narrow(1, 0, 1)?;
         let wd = warped.detach();
         let sq = splat_bilinear(&wd, &fm, &unit, hw, hw)?;
         let grid = Tensor::cat(&[&obs_depth, &so.weight, &sq.sum, &sq.weight], 1)?;
@@ -947,17 +945,6 @@ fn vote_targets(
     })
 }
 
-/// Channel helpers for a [`crate::nn::grid2d::Splat`].
-struct Splat2;
-
-impl Splat2 {
-    /// The weighted mean of channel `c` where any weight landed (B, 1, H, W), and the mask.
-    fn mean_channel(s: &crate::nn::grid2d::Splat, c: usize) -> Result<(Tensor, Tensor)> {
-        let (mean, mask) = s.mean(1e-3)?;
-        Ok((mean.narrow(1, c, 1)?, mask))
-    }
-}
-
 impl PoseTracker for GaptDar {
     fn name(&self) -> &str {
         MODEL_NAME
@@ -968,25 +955,7 @@ impl PoseTracker for GaptDar {
     }
 
     fn step(&mut self, obs: &Observation) -> Result<Prediction> {
-        let (n, m) = (self.cfg.fusion.num_points, self.cfg.fusion.num_mesh_queries);
-        if obs.points.len() != n || obs.prev_points.len() != n || obs.mesh_nocs.len() != m {
-            return Err(Error::invalid(format!(
-                "gaptdar expects {n} points and {m} mesh queries per frame, got {} / {} / {}",
-                obs.points.len(),
-                obs.prev_points.len(),
-                obs.mesh_nocs.len()
-            )));
-        }
-        let x = Batch {
-            batch_size: 1,
-            pos1: obs.prev_points.to_vec(),
-            rgb1: obs.prev_rgb.to_vec(),
-            nocs1: obs.prev_nocs.to_vec(),
-            pos2: obs.points.to_vec(),
-            rgb2: obs.rgb.to_vec(),
-            mesh_nocs: obs.mesh_nocs.to_vec(),
-            ..Default::default()
-        };
+        let x = self.cfg.fusion.observation_batch(MODEL_NAME, obs)?;
         let inf = self.infer(&x, obs.refine_mesh)?;
         Ok(Prediction {
             nocs: inf.nocs,

@@ -121,6 +121,30 @@ impl FusionConfig {
         }
     }
 
+    /// A tracking step's observation as a batch of one, after checking its sizes against this config (`model`
+    /// names the model in the error).
+    pub fn observation_batch(&self, model: &str, obs: &Observation) -> Result<Batch> {
+        let (n, m) = (self.num_points, self.num_mesh_queries);
+        if obs.points.len() != n || obs.prev_points.len() != n || obs.mesh_nocs.len() != m {
+            return Err(Error::invalid(format!(
+                "{model} expects {n} points and {m} mesh queries per frame, got {} / {} / {}",
+                obs.points.len(),
+                obs.prev_points.len(),
+                obs.mesh_nocs.len()
+            )));
+        }
+        Ok(Batch {
+            batch_size: 1,
+            pos1: obs.prev_points.to_vec(),
+            rgb1: obs.prev_rgb.to_vec(),
+            nocs1: obs.prev_nocs.to_vec(),
+            pos2: obs.points.to_vec(),
+            rgb2: obs.rgb.to_vec(),
+            mesh_nocs: obs.mesh_nocs.to_vec(),
+            ..Default::default()
+        })
+    }
+
     /// The per-frame sizes the fusion stage trains and tracks at.
     pub fn pair_sizes(&self) -> PairSizes {
         PairSizes {
@@ -772,12 +796,9 @@ impl GarmentTracking {
     /// # Ok::<(), gaptdar::Error>(())
     /// ```
     pub fn from_pretrained(name: &str, device: &Device) -> Result<Self> {
-        let ckpt = crate::hub::resolve(name)?;
-        let cfg: Config = ckpt.config(MODEL_NAME)?;
-        let varmap = candle_nn::VarMap::new();
-        let model = Self::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, device))?;
-        ckpt.load_weights(&varmap)?;
-        Ok(model)
+        crate::hub::load_model(name, MODEL_NAME, device, |cfg: &Config, vb| {
+            Self::new(cfg, vb)
+        })
     }
 
     /// The configuration.
@@ -843,25 +864,7 @@ impl PoseTracker for GarmentTracking {
     }
 
     fn step(&mut self, obs: &Observation) -> Result<Prediction> {
-        let (n, m) = (self.cfg.fusion.num_points, self.cfg.fusion.num_mesh_queries);
-        if obs.points.len() != n || obs.prev_points.len() != n || obs.mesh_nocs.len() != m {
-            return Err(Error::invalid(format!(
-                "garmenttracking expects {n} points and {m} mesh queries per frame (track with --points {n} --queries {m}), got {} / {} / {}",
-                obs.points.len(),
-                obs.prev_points.len(),
-                obs.mesh_nocs.len()
-            )));
-        }
-        let x = Batch {
-            batch_size: 1,
-            pos1: obs.prev_points.to_vec(),
-            rgb1: obs.prev_rgb.to_vec(),
-            nocs1: obs.prev_nocs.to_vec(),
-            pos2: obs.points.to_vec(),
-            rgb2: obs.rgb.to_vec(),
-            mesh_nocs: obs.mesh_nocs.to_vec(),
-            ..Default::default()
-        };
+        let x = self.cfg.fusion.observation_batch(MODEL_NAME, obs)?;
         let out = self.forward(&x, false)?;
         let nocs = to_rows(&decode_bins(&out.refined_logits)?)?;
         let refined = to_rows(&out.refined_mesh_nocs)?;

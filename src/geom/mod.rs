@@ -2,17 +2,19 @@
 //! point–triangle / ray–triangle queries the synthetic data generator and its tests use; and GaPT-DAR's geometric
 //! blocks: projection planes ([`plane`]), their supervision ([`gt_plane`]), the voting heads' aggregation and
 //! losses ([`voting`]), the eq. (3) pre-alignment ([`prealign`]) and the TPS warp ([`tps`]). `docs/gaptdar.md`
-//! records the decisions behind them.
+//! records the decisions behind them. GarmentNets': [`winding`] numbers and [`marching_cubes`] (docs/garmentnets.md).
 //!
 //! Positions are `[f32; 3]` in metres; faces are `[u32; 3]` vertex indices.
 
 pub mod gt_plane;
 pub mod io;
 pub mod knn;
+pub mod marching_cubes;
 pub mod plane;
 pub mod prealign;
 pub mod tps;
 pub mod voting;
+pub mod winding;
 
 use std::collections::HashMap;
 

@@ -26,6 +26,9 @@ use std::path::PathBuf;
 #[derive(Parser)]
 #[command(about = "Evaluate gaptdar trackers on VR-Folding-layout test splits")]
 struct Args {
+    /// Skip GarmentNets' surface reconstruction (marching cubes each frame) and its Chamfer column.
+    #[arg(long)]
+    no_surfaces: bool,
     /// Comma-separated checkpoint names or paths, or `nn-propagation` (the non-learned baseline).
     #[arg(long, value_delimiter = ',', required = true)]
     models: Vec<String>,
@@ -142,6 +145,8 @@ fn main() -> Result<()> {
     } in variants
     {
         let name = &name;
+        // GarmentNets' marching-cubes surface, scored beside the protocol metrics (no-op for the trackers).
+        tracker.set_surface_extraction(!args.no_surfaces);
         for root in &roots {
             // Generated roots are all test data; real roots use their test split.
             let videos = if args.data.is_empty() {
@@ -331,6 +336,24 @@ fn tables(rows: &[Value]) -> String {
             cell(l, "D_chamf_cm", false),
             cell(l, "D_nocs", false),
         );
+    }
+    let surf: Vec<&Value> = rows
+        .iter()
+        .filter(base)
+        .filter(|r| r.get("surface_chamf_cm").is_some())
+        .collect();
+    if !surf.is_empty() {
+        md += "\nReconstructed surface (GarmentNets: marching cubes of the decoded winding number, warped to task space): Chamfer distance (cm) to the GT mesh, 10 000 samples each.\n\n";
+        md += "| category | model | task | surface Chamfer |\n| --- | --- | --- | --- |\n";
+        for r in surf {
+            md += &format!(
+                "| {} | {} | {} | {:.2} |\n",
+                r["category"].as_str().unwrap_or(""),
+                label(r),
+                r["task"].as_str().unwrap_or(""),
+                num(r, "surface_chamf_cm")
+            );
+        }
     }
     let settings: Vec<(f64, f64)> = {
         let mut s: Vec<(f64, f64)> = rows

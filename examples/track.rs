@@ -21,7 +21,7 @@ use std::path::PathBuf;
 #[derive(Parser)]
 #[command(about = "Track a garment video with a gaptdar checkpoint")]
 struct Args {
-    /// Model: garmenttracking, or nn-propagation (the non-learned baseline, no checkpoint).
+    /// Model: garmenttracking, gaptdar, garmentnets, or nn-propagation (the non-learned baseline, no checkpoint).
     #[arg(long, default_value = "garmenttracking")]
     model: String,
     /// Checkpoint name or folder (default: <model>-<category>).
@@ -138,6 +138,8 @@ fn main() -> Result<()> {
         Some(s) => opts.with_sizes(s),
         None => opts,
     };
+    // Models that reconstruct a surface (GarmentNets' marching cubes) draw it in a fourth panel.
+    model.set_surface_extraction(true);
     let run = track_video(&ds, video, model.as_mut(), &opts)?;
     let report = run.report();
 
@@ -171,6 +173,9 @@ fn main() -> Result<()> {
         acc("A@10cm"),
         run.fps()
     );
+    if let Some(c) = s.surface_chamf_cm {
+        println!("reconstructed surface (marching cubes, warped): Chamfer distance to the GT mesh {c:.2} cm");
+    }
     let mut metrics = serde_json::json!({
         "model": model.name(),
         "checkpoint": name,
@@ -199,6 +204,13 @@ fn main() -> Result<()> {
         if let Some(view) = &f.prediction.plane_view {
             img = viz::beside(&img, &viz::plane_panel(view, &f.mesh_nocs));
         }
+        if let Some(surface) = &f.prediction.surface {
+            img = viz::beside(&img, &viz::surface_panel(surface, &cam));
+            gaptdar::geom::io::write_ply_ascii(
+                &args.out.join(format!("surface_{i:03}.ply")),
+                &surface.mesh,
+            )?;
+        }
         viz::save_png(&img, &args.out.join(format!("frame_{i:03}.png")))?;
         let cols: Vec<[u8; 3]> = f.mesh_nocs.iter().map(|&n| viz::nocs_color(n)).collect();
         viz::write_ply_points(
@@ -213,7 +225,7 @@ fn main() -> Result<()> {
         &args.out.join("contact_sheet.png"),
     )?;
     println!(
-        "wrote {}/{{metrics.json, frame_*.png, contact_sheet.png, pred_*.ply}} (panels: input coloured by predicted NOCS | predicted complete garment | ground truth) in {:.1} s",
+        "wrote {}/{{metrics.json, frame_*.png, contact_sheet.png, pred_*.ply}} (panels: input coloured by predicted NOCS | predicted complete garment | ground truth [| GaPT-DAR's plane view] [| GarmentNets' reconstructed surface, also surface_*.ply]) in {:.1} s",
         args.out.display(),
         t0.elapsed().as_secs_f64()
     );

@@ -13,6 +13,7 @@ use candle_nn::{VarBuilder, VarMap};
 use clap::Parser;
 use gaptdar::data::{Dataset, Split};
 use gaptdar::models::gaptdar::GaptDar;
+use gaptdar::models::garmentnets::{GarmentNets, Stage};
 use gaptdar::models::garmenttracking::{Config, FusionConfig, GarmentTracking};
 use gaptdar::track::PoseTracker;
 use gaptdar::track::{track_video, GtCorrespondence, TrackOptions};
@@ -73,6 +74,10 @@ struct Args {
     /// Test videos to measure the model card's metrics on (0 = skip).
     #[arg(long, default_value_t = 8)]
     eval_videos: usize,
+    /// Two-stage models (GarmentNets): the share of `--steps` and `--minutes` given to stage 1; stage 2 (stage 1
+    /// frozen) gets the rest.
+    #[arg(long, default_value_t = 0.4)]
+    stage1_share: f64,
 }
 
 /// What the trainer needs of a model of the zoo.
@@ -80,22 +85,34 @@ trait Zoo: Trainable + PoseTracker + Clone + Sized {
     type Cfg: serde::Serialize + serde::de::DeserializeOwned + PartialEq + Clone;
     const NAME: &'static str;
     fn preset(name: &str) -> Result<Self::Cfg>;
-    fn fusion(cfg: &mut Self::Cfg) -> &mut FusionConfig;
+    /// The fusion stage's settings, for the models that have one (the `--attention-*`/`--search-*` flags).
+    fn fusion(_cfg: &mut Self::Cfg) -> Option<&mut FusionConfig> {
+        None
+    }
     fn build(cfg: &Self::Cfg, vb: VarBuilder) -> gaptdar::Result<Self>;
+    /// Training stages, run in order (one for the tracking models).
+    fn stages() -> &'static [&'static str] {
+        &["all"]
+    }
+    fn set_stage(&mut self, _i: usize) {}
+}
+
+fn preset_of<C>(name: &str, tiny: fn() -> C, paper: fn() -> C) -> Result<C> {
+    Ok(match name {
+        "tiny" => tiny(),
+        "paper" => paper(),
+        p => bail!("unknown preset {p:?} (tiny or paper)"),
+    })
 }
 
 impl Zoo for GarmentTracking {
     type Cfg = Config;
     const NAME: &'static str = "garmenttracking";
     fn preset(name: &str) -> Result<Config> {
-        Ok(match name {
-            "tiny" => Config::tiny(),
-            "paper" => Config::paper(),
-            p => bail!("unknown preset {p:?} (tiny or paper)"),
-        })
+        preset_of(name, Config::tiny, Config::paper)
     }
-    fn fusion(cfg: &mut Config) -> &mut FusionConfig {
-        &mut cfg.fusion
+    fn fusion(cfg: &mut Config) -> Option<&mut FusionConfig> {
+        Some(&mut cfg.fusion)
     }
     fn build(cfg: &Config, vb: VarBuilder) -> gaptdar::Result<Self> {
         GarmentTracking::new(cfg, vb)
@@ -106,17 +123,35 @@ impl Zoo for GaptDar {
     type Cfg = gaptdar::models::gaptdar::Config;
     const NAME: &'static str = "gaptdar";
     fn preset(name: &str) -> Result<Self::Cfg> {
-        Ok(match name {
-            "tiny" => Self::Cfg::tiny(),
-            "paper" => Self::Cfg::paper(),
-            p => bail!("unknown preset {p:?} (tiny or paper)"),
-        })
+        preset_of(name, Self::Cfg::tiny, Self::Cfg::paper)
     }
-    fn fusion(cfg: &mut Self::Cfg) -> &mut FusionConfig {
-        &mut cfg.fusion
+    fn fusion(cfg: &mut Self::Cfg) -> Option<&mut FusionConfig> {
+        Some(&mut cfg.fusion)
     }
     fn build(cfg: &Self::Cfg, vb: VarBuilder) -> gaptdar::Result<Self> {
         GaptDar::new(cfg, vb)
+    }
+}
+
+impl Zoo for GarmentNets {
+    type Cfg = gaptdar::models::garmentnets::Config;
+    const NAME: &'static str = "garmentnets";
+    fn preset(name: &str) -> Result<Self::Cfg> {
+        preset_of(name, Self::Cfg::tiny, Self::Cfg::paper)
+    }
+    fn build(cfg: &Self::Cfg, vb: VarBuilder) -> gaptdar::Result<Self> {
+        GarmentNets::new(cfg, vb)
+    }
+    /// As the original: stage 1 (PointNet++ NOCS), then stage 2 (volume and decoders) with stage 1 frozen.
+    fn stages() -> &'static [&'static str] {
+        &["canonical", "volume"]
+    }
+    fn set_stage(&mut self, i: usize) {
+        self.set_stage(if i == 0 {
+            Stage::Canonical
+        } else {
+            Stage::Volume
+        });
     }
 }
 
@@ -125,21 +160,26 @@ fn main() -> Result<()> {
     match args.model.as_str() {
         "garmenttracking" => run::<GarmentTracking>(args),
         "gaptdar" => run::<GaptDar>(args),
+        "garmentnets" => run::<GarmentNets>(args),
         m => {
-            bail!("unknown or not yet trainable model {m:?} (available: garmenttracking, gaptdar)")
+            bail!("unknown model {m:?} (available: garmenttracking, gaptdar, garmentnets)")
         }
     }
 }
 
 fn run<M: Zoo>(args: Args) -> Result<()> {
     let mut cfg = M::preset(&args.preset)?;
-    if let Some(t) = args.attention_temperature {
-        M::fusion(&mut cfg).attention_temperature = t;
+    if args.attention_temperature.is_some() || args.search_nocs_prior.is_some() {
+        let Some(f) = M::fusion(&mut cfg) else {
+            bail!("{} has no fusion stage: --attention-temperature and --search-nocs-prior do not apply", M::NAME);
+        };
+        if let Some(t) = args.attention_temperature {
+            f.attention_temperature = t;
+        }
+        if let Some(p) = args.search_nocs_prior {
+            f.search_nocs_prior = p;
+        }
     }
-    if let Some(p) = args.search_nocs_prior {
-        M::fusion(&mut cfg).search_nocs_prior = p;
-    }
-    let fusion = M::fusion(&mut cfg).clone();
     let roots: Vec<Dataset> = args
         .data
         .iter()
@@ -156,7 +196,7 @@ fn run<M: Zoo>(args: Args) -> Result<()> {
     }
     let device = Device::Cpu;
     let varmap = VarMap::new();
-    let model = M::build(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &device))?;
+    let mut model = M::build(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &device))?;
     if let Some(r) = &args.resume {
         let ck = gaptdar::hub::resolve(r)?;
         let stored: M::Cfg = ck.config(M::NAME)?;
@@ -170,59 +210,91 @@ fn run<M: Zoo>(args: Args) -> Result<()> {
         eprintln!("resumed from {}", ck.dir.display());
     }
     let parameters: usize = varmap.all_vars().iter().map(|v| v.elem_count()).sum();
-    let opts = TrainOptions {
-        steps: args.steps,
-        minutes: args.minutes,
-        batch_size: args.batch_size,
-        lr: args.lr,
-        weight_decay: args.weight_decay,
-        warmup_steps: args.warmup,
-        val_every: args.val_every,
-        val_pairs: 16,
-        augment: !args.no_augment,
-        seed: args.seed,
-    };
-    let bar = ProgressBar::new(args.steps as u64);
-    bar.set_style(
-        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} {msg}")?
-            .progress_chars("=> "),
-    );
-    let mut last_val = f32::NAN;
-    let report = train(&model, &varmap, &roots, &opts, |p| {
-        if let Some(v) = p.val_loss {
-            last_val = v;
-        }
-        if bar.is_hidden() && (p.step % 25 == 0 || p.val_loss.is_some()) {
-            // No terminal (a log file): one plain line now and then, with the loss terms.
-            let terms: Vec<String> = p.terms.iter().map(|(n, v)| format!("{n} {v:.4}")).collect();
+    let stages = M::stages();
+    if !(args.stage1_share > 0.0 && args.stage1_share < 1.0) && stages.len() > 1 {
+        bail!(
+            "--stage1-share must be in (0, 1), got {}",
+            args.stage1_share
+        );
+    }
+    let mut reports = Vec::new();
+    for (i, stage) in stages.iter().enumerate() {
+        // Two stages: stage 1 gets `stage1_share` of both budgets, stage 2 the rest.
+        let share = match (stages.len(), i) {
+            (1, _) => 1.0,
+            (_, 0) => args.stage1_share,
+            _ => 1.0 - args.stage1_share,
+        };
+        let steps = ((args.steps as f64 * share).round() as usize).max(1);
+        let opts = TrainOptions {
+            steps,
+            minutes: args.minutes.map(|m| m * share),
+            batch_size: args.batch_size,
+            lr: args.lr,
+            weight_decay: args.weight_decay,
+            warmup_steps: args.warmup.min(steps / 2),
+            val_every: args.val_every,
+            val_pairs: 16,
+            augment: !args.no_augment,
+            seed: args.seed,
+        };
+        model.set_stage(i);
+        if stages.len() > 1 {
             eprintln!(
-                "step {}/{} {:.0}s loss {:.4} ({}) val {:.4} lr {:.1e}",
-                p.step,
-                p.steps,
-                p.elapsed_s,
-                p.loss,
-                terms.join(", "),
-                last_val,
-                p.lr
+                "stage {} of {}: {stage} ({steps} steps)",
+                i + 1,
+                stages.len()
             );
         }
-        bar.set_position(p.step as u64);
-        bar.set_message(format!(
-            "loss {:.4} val {:.4} lr {:.1e}",
-            p.loss, last_val, p.lr
-        ));
-    })?;
-    bar.finish();
+        let bar = ProgressBar::new(steps as u64);
+        bar.set_style(
+            ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} {msg}")?
+                .progress_chars("=> "),
+        );
+        let mut last_val = f32::NAN;
+        let report = train(&model, &varmap, &roots, &opts, |p| {
+            if let Some(v) = p.val_loss {
+                last_val = v;
+            }
+            if bar.is_hidden() && (p.step % 25 == 0 || p.val_loss.is_some()) {
+                // No terminal (a log file): one plain line now and then, with the loss terms.
+                let terms: Vec<String> =
+                    p.terms.iter().map(|(n, v)| format!("{n} {v:.4}")).collect();
+                eprintln!(
+                    "{stage} step {}/{} {:.0}s loss {:.4} ({}) val {:.4} lr {:.1e}",
+                    p.step,
+                    p.steps,
+                    p.elapsed_s,
+                    p.loss,
+                    terms.join(", "),
+                    last_val,
+                    p.lr
+                );
+            }
+            bar.set_position(p.step as u64);
+            bar.set_message(format!(
+                "loss {:.4} val {:.4} lr {:.1e}",
+                p.loss, last_val, p.lr
+            ));
+        })?;
+        bar.finish();
+        reports.push((stage.to_string(), report));
+    }
+    let mut report = reports[reports.len() - 1].1.clone();
+    report.steps = reports.iter().map(|r| r.1.steps).sum();
+    report.wall_seconds = reports.iter().map(|r| r.1.wall_seconds).sum();
 
     // Metrics on the test split (the val split, or all videos, when the roots are too small to have one).
     let mut tracker = model.clone();
+    tracker.set_surface_extraction(true);
+    let sizes = tracker
+        .sizes()
+        .context("a trained model has fixed per-frame sizes")?;
     let topts = TrackOptions {
-        num_points: fusion.num_points,
-        num_mesh_queries: fusion.num_mesh_queries,
-        voxel_size: fusion.voxel_size,
         gt: GtCorrespondence::NearestNocs,
         ..TrackOptions::default()
-    };
+    }
+    .with_sizes(sizes);
     let mut records = Vec::new();
     let mut split_used = "test";
     let mut videos_used = 0;
@@ -273,12 +345,13 @@ fn run<M: Zoo>(args: Args) -> Result<()> {
         data,
         command: &format!("cargo run --release --example train -- {}", command.split_once(' ').map_or("", |c| c.1)),
         report: &report,
+        stages: if reports.len() > 1 { reports.clone() } else { Vec::new() },
         parameters,
         hardware: format!("CPU, {} threads", rayon::current_num_threads()),
         metrics: summary.as_ref(),
         metrics_protocol: format!(
             "Tracked {videos_used} {split_used}-split video(s) from GT first-frame NOCS (noise 0), GarmentTracking's protocol (nearest GT NOCS sample), {} points, {} queries.",
-            fusion.num_points, fusion.num_mesh_queries
+            sizes.num_points, sizes.num_mesh_queries
         ),
     });
     let ck = gaptdar::hub::save(&args.out, &cfg, &varmap, &card)?;

@@ -102,6 +102,9 @@ pub struct FrameRecord {
     pub d_nocs: f64,
     pub d_chamf: f64,
     pub d_corr: f64,
+    /// Chamfer distance of a model's reconstructed surface to the GT mesh (GarmentNets), where it has one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub surface_chamf: Option<f64>,
 }
 
 impl FrameRecord {
@@ -119,6 +122,7 @@ impl FrameRecord {
             d_nocs: d_nocs(pred_nocs, gt_nocs, aabb)?,
             d_chamf: d_chamfer(pred_points, gt_points)?,
             d_corr: d_corr(pred_points, gt_points)?,
+            surface_chamf: None,
         })
     }
 }
@@ -134,6 +138,9 @@ pub struct Summary {
     pub d_corr_cm: f64,
     /// `"A@3cm"` → fraction of frames, for each of [`ACCURACY_THRESHOLDS_M`].
     pub accuracy: BTreeMap<String, f64>,
+    /// Mean reconstructed-surface Chamfer distance (cm) over the frames that have one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub surface_chamf_cm: Option<f64>,
 }
 
 impl Summary {
@@ -144,6 +151,9 @@ impl Summary {
         m.insert("D_nocs".into(), self.d_nocs_cm.into());
         m.insert("D_chamf_cm".into(), self.d_chamf_cm.into());
         m.insert("D_corr_cm".into(), self.d_corr_cm.into());
+        if let Some(c) = self.surface_chamf_cm {
+            m.insert("surface_chamf_cm".into(), c.into());
+        }
         for t in ACCURACY_THRESHOLDS_M {
             let cm = (t * 100.0).round();
             let a = self
@@ -193,6 +203,10 @@ impl Report {
             d_chamf_cm: 100.0 * nan_mean(records.iter().map(|r| r.d_chamf)),
             d_corr_cm: 100.0 * nan_mean(records.iter().map(|r| r.d_corr)),
             accuracy,
+            surface_chamf_cm: records
+                .iter()
+                .any(|r| r.surface_chamf.is_some())
+                .then(|| 100.0 * nan_mean(records.iter().filter_map(|r| r.surface_chamf))),
         };
         Report { summary, records }
     }

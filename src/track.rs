@@ -84,6 +84,18 @@ pub struct Prediction {
     pub refined_mesh_nocs: Option<Vec<[f32; 3]>>,
     /// The 2D plane view, for models that deform in a plane (GaPT-DAR).
     pub plane_view: Option<PlaneView>,
+    /// The reconstructed complete surface, for models that build one (GarmentNets' marching-cubes mesh), when
+    /// [`PoseTracker::set_surface_extraction`] asked for it.
+    pub surface: Option<Surface>,
+}
+
+/// A reconstructed garment surface: a task-space triangle mesh whose every vertex carries its NOCS.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Surface {
+    /// Task-space mesh (metres).
+    pub mesh: crate::geom::TriMesh,
+    /// NOCS of each vertex.
+    pub nocs: Vec<[f32; 3]>,
 }
 
 /// GaPT-DAR's projection plane for one frame, in normalised observed-plane coordinates (≈ [−1, 1]²): the
@@ -106,6 +118,9 @@ pub trait PoseTracker {
     fn sizes(&self) -> Option<PairSizes> {
         None
     }
+    /// Asks models that can reconstruct a complete surface to return it in [`Prediction::surface`] (off by
+    /// default: it costs time). Models without one ignore it.
+    fn set_surface_extraction(&mut self, _on: bool) {}
 }
 
 /// How a step's predicted query positions are scored.
@@ -406,14 +421,18 @@ pub fn track_video(
                     .collect()
             }
         };
-        records.push(FrameRecord::compute(
+        let mut record = FrameRecord::compute(
             &cur.key,
             &pred.nocs,
             &cur.gt_nocs,
             &pred.mesh_points,
             &gt_mesh_points,
             &aabb,
-        )?);
+        )?;
+        if let Some(s) = &pred.surface {
+            record.surface_chamf = Some(surface_chamfer(&s.mesh, &frame.mesh, fseed)?);
+        }
+        records.push(record);
         if refine_mesh {
             mesh_nocs = tracked_nocs.clone();
         }
@@ -435,6 +454,25 @@ pub fn track_video(
         frames: out,
         records,
     })
+}
+
+/// Chamfer distance (metres, symmetric, as D_chamf) between a reconstructed task-space surface and the frame's
+/// GT mesh, each sampled at 10 000 area-weighted points (GarmentNets' `chamfer_symmetrical_sim_no_hole`); NaN
+/// for an empty surface.
+pub fn surface_chamfer(
+    surface: &crate::geom::TriMesh,
+    gt: &crate::data::Mesh,
+    seed: u64,
+) -> Result<f64> {
+    const SAMPLES: usize = 10_000;
+    if surface.faces.is_empty() {
+        return Ok(f64::NAN);
+    }
+    let pred =
+        SurfaceSamples::new(&surface.verts, &surface.faces, SAMPLES, seed)?.eval(&surface.verts);
+    let truth =
+        SurfaceSamples::new(&gt.verts, &gt.faces, SAMPLES, seed.wrapping_add(1))?.eval(&gt.verts);
+    crate::metrics::d_chamfer(&pred, &truth)
 }
 
 /// A non-learned baseline: nearest-neighbour propagation. Each new point takes the NOCS of its nearest previous
@@ -462,6 +500,7 @@ impl PoseTracker for NearestNeighborTracker {
             mesh_points,
             refined_mesh_nocs: None,
             plane_view: None,
+            surface: None,
         })
     }
 }

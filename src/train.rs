@@ -12,6 +12,7 @@
 //!   wall-clock budget, periodic validation.
 
 use crate::data::sample::{rotate_y, NocsNoise, SurfaceSamples};
+use crate::data::vrfolding::parse_sample_key;
 use crate::data::{Dataset, Split};
 use crate::track::sample_frame;
 use crate::{Error, Result};
@@ -44,6 +45,10 @@ pub struct PairBatch {
     pub keys2: Vec<String>,
     pub meshes2: Vec<std::sync::Arc<crate::data::Mesh>>,
     pub y_rotations: Vec<f32>,
+    /// GarmentNets' shape targets, where [`PairSizes::volume`] asks for them: NOCS query points of frame k+1's
+    /// canonical volume and the instance's winding number there (trilinear from its winding-number volume).
+    pub volume_queries: Vec<[f32; 3]>,
+    pub volume_wnf: Vec<f32>,
 }
 
 impl PairBatch {
@@ -62,6 +67,8 @@ impl PairBatch {
         self.keys2.extend(o.keys2);
         self.meshes2.extend(o.meshes2);
         self.y_rotations.extend(o.y_rotations);
+        self.volume_queries.extend(o.volume_queries);
+        self.volume_wnf.extend(o.volume_wnf);
     }
 }
 
@@ -72,6 +79,51 @@ pub struct PairSizes {
     pub num_points: usize,
     pub num_mesh_queries: usize,
     pub voxel_size: f32,
+    /// Winding-number targets (GarmentNets); `None` for the tracking models.
+    pub volume: Option<VolumeSampling>,
+}
+
+/// How GarmentNets' canonical-volume queries are drawn per frame.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct VolumeSampling {
+    /// Queries per frame.
+    pub count: usize,
+    /// Fraction of them near the surface: an area-weighted point of the canonical mesh plus N(0, σ²) per axis;
+    /// the rest uniform in [0,1]³ (GarmentNets' default is all uniform).
+    pub near_surface_fraction: f32,
+    /// σ of the near-surface offsets, NOCS units.
+    pub near_surface_sigma: f32,
+    /// Resolution of the winding-number volume computed for instances whose root stores none.
+    pub resolution: usize,
+}
+
+/// `s.count` volume queries for one frame (seeded) and their winding numbers from `volume`.
+pub fn volume_targets(
+    s: &VolumeSampling,
+    mesh: &crate::data::Mesh,
+    volume: &crate::data::WindingVolume,
+    seed: u64,
+) -> Result<(Vec<[f32; 3]>, Vec<f32>)> {
+    use rand_distr::{Distribution, Normal};
+    let near =
+        ((s.count as f32 * s.near_surface_fraction.clamp(0.0, 1.0)).round() as usize).min(s.count);
+    let mut r = ChaCha8Rng::seed_from_u64(seed);
+    let mut q: Vec<[f32; 3]> = Vec::with_capacity(s.count);
+    if near > 0 {
+        let normal = Normal::new(0.0f32, s.near_surface_sigma.max(0.0))
+            .map_err(|e| Error::Config(format!("near-surface sigma: {e}")))?;
+        let on = SurfaceSamples::new(&mesh.nocs_verts, &mesh.faces, near, seed.wrapping_add(1))?
+            .eval(&mesh.nocs_verts);
+        q.extend(
+            on.into_iter()
+                .map(|p| p.map(|x| (x + normal.sample(&mut r)).clamp(0.0, 1.0))),
+        );
+    }
+    while q.len() < s.count {
+        q.push([r.random::<f32>(), r.random::<f32>(), r.random::<f32>()]);
+    }
+    let wnf = q.iter().map(|&p| volume.sample(p)).collect();
+    Ok((q, wnf))
 }
 
 /// One pair `(k, k+1)` of `ds` as a batch of one; `augment` switches the rotation and NOCS perturbations.
@@ -130,8 +182,18 @@ pub fn pair_batch(
         nocs1 = noise.apply_points(&nocs1, seed.wrapping_add(13));
         mesh_nocs = noise.apply_mesh(&mesh_nocs, seed.wrapping_add(17));
     }
+    let (volume_queries, volume_wnf) = match &sizes.volume {
+        Some(vs) => {
+            let instance = parse_sample_key(&f2.key)?.instance.to_string();
+            let volume = ds.winding_volume(&instance, &f2.mesh, vs.resolution)?;
+            volume_targets(vs, &f2.mesh, &volume, seed.wrapping_add(19))?
+        }
+        None => (Vec::new(), Vec::new()),
+    };
     Ok(PairBatch {
         batch_size: 1,
+        volume_queries,
+        volume_wnf,
         pos1,
         rgb1: s1.rgb,
         nocs1,
@@ -355,6 +417,9 @@ pub struct CardInfo<'a> {
     /// The exact command that produced the checkpoint.
     pub command: &'a str,
     pub report: &'a TrainReport,
+    /// For models trained in stages (GarmentNets): each stage's name and report, one table row each; empty
+    /// for single-stage training (`report` is the row).
+    pub stages: Vec<(String, TrainReport)>,
     pub parameters: usize,
     pub hardware: String,
     /// Test-split metrics of this checkpoint, from this run.
@@ -393,32 +458,49 @@ pub fn model_card(c: &CardInfo) -> String {
     );
     s += "## Training\n\n";
     s += &format!("```sh\n{}\n```\n\n", c.command);
-    s += &format!(
-        "| steps | wall time | batch | peak lr | weight decay | warm-up | augmentation | final train loss | hardware |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- |\n| {} | {:.1} min | {} | {} | {} | {} | {} | {:.4} | {} |\n\n",
-        r.steps,
-        r.wall_seconds / 60.0,
-        r.options.batch_size,
-        r.options.lr,
-        r.options.weight_decay,
-        r.options.warmup_steps,
-        r.options.augment,
-        r.final_train_loss,
-        c.hardware
-    );
-    if !r.val_history.is_empty() {
-        s += "Validation loss: ";
-        s += &r
-            .val_history
-            .iter()
-            .map(|(st, v)| format!("{v:.4} @ {st}"))
-            .collect::<Vec<_>>()
-            .join(", ");
-        s += "\n\n";
+    s += "| stage | steps | wall time | batch | peak lr | weight decay | warm-up | augmentation | final train loss | hardware |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n";
+    let single = [("all".to_string(), r.clone())];
+    let stages: &[(String, TrainReport)] = if c.stages.is_empty() {
+        &single
+    } else {
+        &c.stages
+    };
+    for (name, r) in stages {
+        s += &format!(
+            "| {name} | {} | {:.1} min | {} | {} | {} | {} | {} | {:.4} | {} |\n",
+            r.steps,
+            r.wall_seconds / 60.0,
+            r.options.batch_size,
+            r.options.lr,
+            r.options.weight_decay,
+            r.options.warmup_steps,
+            r.options.augment,
+            r.final_train_loss,
+            c.hardware
+        );
+    }
+    s += "\n";
+    for (name, r) in stages {
+        if !r.val_history.is_empty() {
+            s += &format!("Validation loss ({name}): ");
+            s += &r
+                .val_history
+                .iter()
+                .map(|(st, v)| format!("{v:.4} @ {st}"))
+                .collect::<Vec<_>>()
+                .join(", ");
+            s += "\n\n";
+        }
     }
     s += "## Metrics\n\n";
     match c.metrics {
         Some(m) => {
             s += &format!("{}\n\n", c.metrics_protocol);
+            if let Some(sc) = m.surface_chamf_cm {
+                s += &format!(
+                    "Reconstructed-surface Chamfer distance to the GT mesh: {sc:.2} cm.\n\n"
+                );
+            }
             s += "| frames | D_nocs (cm) | D_chamf (cm) | D_corr (cm) | A@3cm | A@5cm | A@8cm | A@10cm | A@15cm |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- |\n";
             let a = |k: &str| m.accuracy.get(k).copied().unwrap_or(f64::NAN);
             s += &format!(

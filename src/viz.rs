@@ -96,6 +96,39 @@ pub fn plane_panel(view: &crate::track::PlaneView, mesh_nocs: &[[f32; 3]]) -> Rg
     img
 }
 
+/// A reconstructed surface (GarmentNets' marching-cubes mesh, warped to task space) as one panel: rasterised,
+/// coloured by each pixel's interpolated NOCS and shaded by the facing of its triangle (|n·v|), so both the shape
+/// and the canonical coordinates show.
+pub fn surface_panel(surface: &crate::track::Surface, cam: &Camera) -> RgbImage {
+    let mut img = RgbImage::from_pixel(PANEL_W, PANEL_H, Rgb([255, 255, 255]));
+    let m = &surface.mesh;
+    if m.faces.is_empty() || surface.nocs.len() != m.verts.len() {
+        return img;
+    }
+    let g = render::rasterize(cam, &m.verts, &m.faces);
+    for (k, &t) in g.tri.iter().enumerate() {
+        if t == u32::MAX {
+            continue;
+        }
+        let f = m.faces[t as usize].map(|i| i as usize);
+        let w = g.bary[k];
+        let nocs = [0, 1, 2].map(|a| (0..3).map(|j| w[j] * surface.nocs[f[j]][a]).sum::<f32>());
+        let [a, b, c] = f.map(|i| cam.to_camera(m.verts[i]));
+        let n = crate::geom::cross(crate::geom::sub(b, a), crate::geom::sub(c, a));
+        let hit = [0, 1, 2].map(|x| (0..3).map(|j| w[j] * [a, b, c][j][x]).sum::<f32>());
+        let facing = (crate::geom::dot(n, hit).abs()
+            / (crate::geom::norm(n) * crate::geom::norm(hit)).max(1e-12))
+        .clamp(0.0, 1.0);
+        let shade = 0.35 + 0.65 * facing;
+        let col = nocs_color(nocs).map(|c| (f32::from(c) * shade) as u8);
+        let (x, y) = ((k % g.width) as u32, (k / g.width) as u32);
+        if x < PANEL_W && y < PANEL_H {
+            img.put_pixel(x, y, Rgb(col));
+        }
+    }
+    img
+}
+
 /// Appends `right` to the right of `left` (same height).
 pub fn beside(left: &RgbImage, right: &RgbImage) -> RgbImage {
     let mut img = RgbImage::from_pixel(

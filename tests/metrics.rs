@@ -93,6 +93,7 @@ fn report_summarises_like_pandas() {
         d_nocs: n,
         d_chamf: c,
         d_corr: r,
+        surface_chamf: None,
     };
     let report = Report::new(vec![
         rec("a", 0.01, 0.02, 0.03),

@@ -52,6 +52,7 @@ impl PoseTracker for Recorder {
                     .collect(),
             ),
             plane_view: None,
+            surface: None,
         };
         self.outputs.push(p.clone());
         Ok(p)

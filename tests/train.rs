@@ -20,6 +20,7 @@ const SIZES: PairSizes = PairSizes {
     num_points: 128,
     num_mesh_queries: 100,
     voxel_size: 0.005,
+    volume: None,
 };
 
 #[test]

@@ -6,9 +6,11 @@
 pub mod category;
 pub mod sample;
 pub mod split;
+pub mod volume;
 pub mod vrfolding;
 pub mod zarr;
 
 pub use category::{Category, Task};
 pub use split::Split;
+pub use volume::WindingVolume;
 pub use vrfolding::{Aabb, Dataset, Frame, HandPose, Mesh, SampleAttrs, Video, Writer};

@@ -251,6 +251,9 @@ pub struct Dataset {
     canonical_aabb: Aabb,
     cloth_aabb: Option<Aabb>,
     intervals: OnceLock<Vec<i64>>,
+    /// Winding-number volumes by instance, read or computed once ([`Dataset::winding_volume`]).
+    volumes:
+        std::sync::Mutex<std::collections::HashMap<String, std::sync::Arc<super::WindingVolume>>>,
 }
 
 fn read_json(path: &Path) -> Result<Value> {
@@ -384,6 +387,7 @@ impl Dataset {
             canonical_aabb,
             cloth_aabb,
             intervals: OnceLock::new(),
+            volumes: Default::default(),
         })
     }
 
@@ -636,6 +640,38 @@ impl Dataset {
         v
     }
 
+    /// The winding-number volume of `instance` (GarmentNets' target): the one stored under
+    /// `instances/<id>/volume/nocs_winding_number_field/<res>` if the root has it (the highest resolution), else
+    /// computed from `mesh`'s canonical vertices at `res_if_missing`³ (seconds) — either way once per instance,
+    /// then shared.
+    pub fn winding_volume(
+        &self,
+        instance: &str,
+        mesh: &Mesh,
+        res_if_missing: usize,
+    ) -> Result<std::sync::Arc<super::WindingVolume>> {
+        let cached = self
+            .volumes
+            .lock()
+            .map_err(|_| Error::invalid("winding-volume cache poisoned"))?
+            .get(instance)
+            .cloned();
+        if let Some(v) = cached {
+            return Ok(v);
+        }
+        let dir = self.root.join("instances").join(instance);
+        let v = match super::WindingVolume::read(&dir)? {
+            Some(v) => v,
+            None => super::WindingVolume::from_mesh(&mesh.nocs_verts, &mesh.faces, res_if_missing)?,
+        };
+        let v = std::sync::Arc::new(v);
+        self.volumes
+            .lock()
+            .map_err(|_| Error::invalid("winding-volume cache poisoned"))?
+            .insert(instance.to_string(), v.clone());
+        Ok(v)
+    }
+
     /// The instances of one split (8:1:1 by instance, identical to GarmentTracking's seed-0 split).
     pub fn split_instances(&self, split: Split) -> Vec<String> {
         let [train, val, test] = split_instances(&self.instances());
@@ -814,6 +850,21 @@ impl Writer {
             }
         }
         Ok(())
+    }
+
+    /// Whether `instances/<instance>/volume/nocs_winding_number_field/` already holds a volume.
+    pub fn has_winding_volume(&self, instance: &str) -> bool {
+        self.root
+            .join("instances")
+            .join(instance)
+            .join("volume")
+            .join(super::volume::WNF_GROUP)
+            .is_dir()
+    }
+
+    /// Writes an instance's winding-number volume under `instances/<instance>/volume/` (GarmentNets' target).
+    pub fn write_winding_volume(&mut self, instance: &str, v: &super::WindingVolume) -> Result<()> {
+        v.write(&self.root.join("instances").join(instance))
     }
 
     /// Writes `summary/` (the canonical box given at creation and the union of all frames' mesh boxes).

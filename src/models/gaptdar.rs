@@ -962,6 +962,7 @@ impl PoseTracker for GaptDar {
             mesh_points: to_rows(&inf.deformed.points)?,
             refined_mesh_nocs: obs.refine_mesh.then_some(inf.refined_mesh_nocs),
             plane_view: inf.deformed.view,
+            surface: None,
         })
     }
 }

@@ -28,7 +28,7 @@ use crate::nn::sparse::{VoxelReduce, Voxelization};
 use crate::track::{Observation, PoseTracker, Prediction};
 use crate::train::{PairBatch, PairSizes, Trainable};
 use crate::{Error, Result};
-use candle_core::{DType, Device, Module, Tensor, D};
+use candle_core::{Device, Module, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
@@ -152,6 +152,7 @@ impl FusionConfig {
             num_points: self.num_points,
             num_mesh_queries: self.num_mesh_queries,
             voxel_size: self.voxel_size,
+            volume: None,
         }
     }
 
@@ -257,53 +258,7 @@ impl Config {
 // NOCS bins
 // ---------------------------------------------------------------------------------------------------------------
 
-/// Bin of a NOCS coordinate: `clamp(trunc(p·(bins−1)), 0, bins−1)` (VirtualGrid with grid points on [0,1]).
-pub fn nocs_bin(p: f32, bins: usize) -> usize {
-    let b = (p * (bins - 1) as f32).trunc();
-    if b.is_nan() {
-        return 0;
-    }
-    (b.max(0.0) as usize).min(bins - 1)
-}
-
-/// Decodes logits (B, N, bins, 3) by argmax to NOCS `idx / (bins − 1)`, (B, N, 3).
-pub fn decode_bins(logits: &Tensor) -> Result<Tensor> {
-    let bins = logits.dim(2)?;
-    let idx = logits.argmax(2)?.to_dtype(DType::F32)?;
-    Ok((idx / (bins - 1) as f64)?)
-}
-
-/// Mean cross-entropy over points × axes of logits (B, N, bins, 3) against NOCS targets (B·N rows).
-pub fn bin_cross_entropy(logits: &Tensor, target: &[[f32; 3]]) -> Result<Tensor> {
-    let (b, n, bins, _) = logits.dims4()?;
-    let mut onehot = vec![0f32; b * n * 3 * bins];
-    for (i, t) in target.iter().enumerate() {
-        for (a, &v) in t.iter().enumerate() {
-            onehot[(i * 3 + a) * bins + nocs_bin(v, bins)] = 1.0;
-        }
-    }
-    let onehot = Tensor::from_vec(onehot, (b, n, 3, bins), logits.device())?;
-    // (B, N, bins, 3) -> (B, N, 3, bins): the softmax axis last, where candle reduces fast.
-    let logits = logits.transpose(2, 3)?.contiguous()?;
-    let logp = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
-    Ok((logp.mul(&onehot)?.sum_all()?.neg()? / (b * n * 3) as f64)?)
-}
-
-/// `B·N` rows as a (B, N, 3) tensor.
-pub fn rows(t: &[[f32; 3]], b: usize, dev: &Device) -> Result<Tensor> {
-    let n = t.len() / b.max(1);
-    Ok(Tensor::from_vec(
-        t.iter().flatten().copied().collect::<Vec<f32>>(),
-        (b, n, 3),
-        dev,
-    )?)
-}
-
-/// A (…, 3) tensor as rows.
-pub fn to_rows(t: &Tensor) -> Result<Vec<[f32; 3]>> {
-    let v = t.flatten_all()?.to_vec1::<f32>()?;
-    Ok(v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
-}
+pub use crate::nn::bins::{bin_cross_entropy, decode_bins, nocs_bin, rows, to_rows};
 
 // ---------------------------------------------------------------------------------------------------------------
 // Inputs
@@ -881,6 +836,7 @@ impl PoseTracker for GarmentTracking {
             mesh_points,
             refined_mesh_nocs: obs.refine_mesh.then_some(refined),
             plane_view: None,
+            surface: None,
         })
     }
 }

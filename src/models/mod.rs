@@ -3,6 +3,7 @@
 //! [`load_tracker`] builds any of them from a checkpoint, by the `"model"` field of its `config.json`.
 
 pub mod gaptdar;
+pub mod garmentnets;
 pub mod garmenttracking;
 
 use crate::track::{NearestNeighborTracker, PoseTracker};
@@ -10,7 +11,12 @@ use crate::{Error, Result};
 use candle_core::Device;
 
 /// The models [`load_tracker`] knows, plus the non-learned baseline `nn-propagation`.
-pub const MODELS: &[&str] = &["gaptdar", "garmenttracking", "nn-propagation"];
+pub const MODELS: &[&str] = &[
+    "gaptdar",
+    "garmenttracking",
+    "garmentnets",
+    "nn-propagation",
+];
 
 /// A tracker from a checkpoint name or path (`hub::resolve`), or the non-learned `nn-propagation` baseline.
 ///
@@ -27,6 +33,10 @@ pub fn load_tracker(name: &str, device: &Device) -> Result<Box<dyn PoseTracker>>
     let ckpt = crate::hub::resolve(name)?;
     match ckpt.model_name()?.as_str() {
         gaptdar::MODEL_NAME => Ok(Box::new(gaptdar::GaptDar::from_pretrained(
+            &ckpt.dir.to_string_lossy(),
+            device,
+        )?)),
+        garmentnets::MODEL_NAME => Ok(Box::new(garmentnets::GarmentNets::from_pretrained(
             &ckpt.dir.to_string_lossy(),
             device,
         )?)),

@@ -7,6 +7,7 @@
 //! code is ambiguous.
 
 pub mod attention;
+pub mod bins;
 mod conv3d_cpu;
 pub mod dense3d;
 pub mod grid;

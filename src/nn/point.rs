@@ -408,3 +408,281 @@ impl FeaturePropagation {
         self.mlp.forward_t(&Tensor::cat(&[&h, skip], 1)?, train)
     }
 }
+
+// ---------------------------------------------------------------------------------------------------------------
+// Batched PointNet++ (several clouds of different sizes in one call, one BatchNorm over all of them)
+// ---------------------------------------------------------------------------------------------------------------
+
+/// Row ranges of consecutive clouds of `sizes` points.
+fn offsets(sizes: &[usize]) -> Vec<usize> {
+    let mut o = Vec::with_capacity(sizes.len() + 1);
+    o.push(0);
+    for s in sizes {
+        o.push(o[o.len() - 1] + s);
+    }
+    o
+}
+
+impl SetAbstraction {
+    /// Several clouds at once: features (ΣN, C) at `pos` (ΣN rows), cloud `b` being the next `sizes[b]` rows.
+    /// FPS and ball query run per cloud, the MLP once over all groups (so BatchNorm sees the whole batch).
+    /// Returns the centres (ΣM rows), their per-cloud counts, and features (ΣM, C').
+    pub fn forward_batch_t(
+        &self,
+        x: &Tensor,
+        pos: &[[f32; 3]],
+        sizes: &[usize],
+        train: bool,
+    ) -> Result<(Vec<[f32; 3]>, Vec<usize>, Tensor)> {
+        let off = offsets(sizes);
+        if off[sizes.len()] != pos.len() || sizes.contains(&0) {
+            return Err(Error::invalid(format!(
+                "set abstraction: cloud sizes {sizes:?} do not cover {} points",
+                pos.len()
+            )));
+        }
+        let mut centres = Vec::new();
+        let mut counts_out = Vec::with_capacity(sizes.len());
+        let mut table = Vec::new();
+        let mut counts = Vec::new();
+        for (b, &n) in sizes.iter().enumerate() {
+            let cloud = &pos[off[b]..off[b + 1]];
+            let m = ((n as f32 * self.ratio).ceil() as usize).clamp(1, n);
+            let idx = farthest_point_sampling(cloud, m, 0)?;
+            let c: Vec<[f32; 3]> = idx.iter().map(|&i| cloud[i as usize]).collect();
+            let (nb, cnt) = ball_query(cloud, &c, self.radius, self.k)?;
+            table.extend(nb.into_iter().map(|i| i + off[b] as u32));
+            counts.extend(cnt);
+            centres.extend(c);
+            counts_out.push(m);
+        }
+        let y = group_and_pool(x, pos, &centres, &table, &counts, self.k, |g| {
+            self.mlp.forward_t(g, train)
+        })?;
+        Ok((centres, counts_out, y))
+    }
+}
+
+/// PointNet++'s global set abstraction: a [`SharedMlp`] on `[x, pos]`, then a max over each cloud's points.
+#[derive(Debug, Clone)]
+pub struct GlobalAbstraction {
+    mlp: SharedMlp,
+}
+
+impl GlobalAbstraction {
+    /// `channels[0]` must be the feature width + 3.
+    pub fn new(channels: &[usize], vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            mlp: SharedMlp::new(channels, MlpOrder::ReluBn, false, vb.pp("mlp"))?,
+        })
+    }
+    /// Features (ΣN, C) at `pos`, clouds of `sizes` → one feature per cloud (B, C').
+    pub fn forward_batch_t(
+        &self,
+        x: &Tensor,
+        pos: &[[f32; 3]],
+        sizes: &[usize],
+        train: bool,
+    ) -> Result<Tensor> {
+        let h = self
+            .mlp
+            .forward_t(&Tensor::cat(&[x, &pos_tensor(pos, x)?], 1)?, train)?;
+        let off = offsets(sizes);
+        let pooled = (0..sizes.len())
+            .map(|b| h.narrow(0, off[b], sizes[b])?.max_keepdim(0))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(Tensor::cat(&pooled, 0)?)
+    }
+}
+
+impl FeaturePropagation {
+    /// Several clouds at once: coarse features (ΣM, C) at `coarse` (clouds of `coarse_sizes`) interpolated to
+    /// `fine` (clouds of `fine_sizes`), concatenated with `skip` (ΣN, S), one MLP over all points.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_batch_t(
+        &self,
+        x: &Tensor,
+        coarse: &[[f32; 3]],
+        coarse_sizes: &[usize],
+        skip: &Tensor,
+        fine: &[[f32; 3]],
+        fine_sizes: &[usize],
+        train: bool,
+    ) -> Result<Tensor> {
+        let (co, fo) = (offsets(coarse_sizes), offsets(fine_sizes));
+        if coarse_sizes.len() != fine_sizes.len()
+            || co[coarse_sizes.len()] != coarse.len()
+            || fo[fine_sizes.len()] != fine.len()
+        {
+            return Err(Error::invalid(
+                "feature propagation: cloud sizes do not fit the points",
+            ));
+        }
+        let parts = (0..coarse_sizes.len())
+            .map(|b| {
+                knn_interpolate(
+                    &x.narrow(0, co[b], coarse_sizes[b])?,
+                    &coarse[co[b]..co[b + 1]],
+                    &fine[fo[b]..fo[b + 1]],
+                    self.k.min(coarse_sizes[b]),
+                )
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let h = Tensor::cat(&parts, 0)?;
+        self.mlp.forward_t(&Tensor::cat(&[&h, skip], 1)?, train)
+    }
+}
+
+/// One set-abstraction level of [`PointNet2Config`].
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SaLevel {
+    /// Fraction of the level's input points kept as centres (FPS).
+    pub ratio: f32,
+    /// Ball-query radius, metres.
+    pub radius: f32,
+    /// Neighbours per centre at most.
+    pub k: usize,
+    /// MLP widths after the input (`[x_j, pos_j − pos_i]`).
+    pub mlp: Vec<usize>,
+}
+
+/// GarmentNets' PointNet++ segmentation network (PyG `pointnet2_segmentation`): two set abstractions, a global
+/// one, three feature propagations back to the input points.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct PointNet2Config {
+    /// Input feature width (RGB: 3).
+    pub in_channels: usize,
+    pub sa1: SaLevel,
+    pub sa2: SaLevel,
+    /// Global abstraction MLP widths (its input is SA2's width + 3).
+    pub global_mlp: Vec<usize>,
+    /// FP3 (global → SA2 centres, k = 1), FP2 (→ SA1 centres, k = 3), FP1 (→ input points, k = 3) widths.
+    pub fp3: Vec<usize>,
+    pub fp2: Vec<usize>,
+    pub fp1: Vec<usize>,
+}
+
+impl PointNet2Config {
+    /// GarmentNets' released sizes (`networks/pointnet2_nocs.py`).
+    pub fn paper() -> Self {
+        PointNet2Config {
+            in_channels: 3,
+            sa1: SaLevel {
+                ratio: 0.5,
+                radius: 0.05,
+                k: 64,
+                mlp: vec![64, 64, 128],
+            },
+            sa2: SaLevel {
+                ratio: 0.25,
+                radius: 0.1,
+                k: 64,
+                mlp: vec![128, 128, 256],
+            },
+            global_mlp: vec![256, 512, 1024],
+            fp3: vec![256, 256],
+            fp2: vec![256, 128],
+            fp1: vec![128, 128, 128],
+        }
+    }
+
+    /// Output width per point.
+    pub fn out_channels(&self) -> usize {
+        *self.fp1.last().unwrap_or(&0)
+    }
+
+    fn check(&self) -> Result<()> {
+        let levels = [
+            &self.sa1.mlp,
+            &self.sa2.mlp,
+            &self.global_mlp,
+            &self.fp3,
+            &self.fp2,
+            &self.fp1,
+        ];
+        if levels.iter().any(|l| l.is_empty()) || self.in_channels == 0 {
+            return Err(Error::Config(
+                "PointNet++: every level needs MLP widths".into(),
+            ));
+        }
+        for sa in [&self.sa1, &self.sa2] {
+            if !(sa.radius > 0.0 && sa.radius.is_finite()) || sa.k == 0 {
+                return Err(Error::Config(format!(
+                    "PointNet++: bad set abstraction {sa:?}"
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
+fn widths(first: usize, rest: &[usize]) -> Vec<usize> {
+    std::iter::once(first).chain(rest.iter().copied()).collect()
+}
+
+/// The network of [`PointNet2Config`]. Names: `sa1.*`, `sa2.*`, `sa3.*`, `fp3.*`, `fp2.*`, `fp1.*`.
+#[derive(Debug, Clone)]
+pub struct PointNet2 {
+    sa1: SetAbstraction,
+    sa2: SetAbstraction,
+    sa3: GlobalAbstraction,
+    fp3: FeaturePropagation,
+    fp2: FeaturePropagation,
+    fp1: FeaturePropagation,
+}
+
+impl PointNet2 {
+    /// Builds the network.
+    pub fn new(cfg: &PointNet2Config, vb: VarBuilder) -> Result<Self> {
+        cfg.check()?;
+        let c1 = *cfg.sa1.mlp.last().unwrap_or(&0);
+        let c2 = *cfg.sa2.mlp.last().unwrap_or(&0);
+        let cg = *cfg.global_mlp.last().unwrap_or(&0);
+        let f3 = *cfg.fp3.last().unwrap_or(&0);
+        let f2 = *cfg.fp2.last().unwrap_or(&0);
+        let sa = |l: &SaLevel, cin: usize, name: &str| {
+            SetAbstraction::new(
+                l.ratio,
+                l.radius,
+                l.k,
+                &widths(cin + 3, &l.mlp),
+                vb.pp(name),
+            )
+        };
+        Ok(Self {
+            sa1: sa(&cfg.sa1, cfg.in_channels, "sa1")?,
+            sa2: sa(&cfg.sa2, c1, "sa2")?,
+            sa3: GlobalAbstraction::new(&widths(c2 + 3, &cfg.global_mlp), vb.pp("sa3"))?,
+            fp3: FeaturePropagation::new(1, &widths(cg + c2, &cfg.fp3), vb.pp("fp3"))?,
+            fp2: FeaturePropagation::new(3, &widths(f3 + c1, &cfg.fp2), vb.pp("fp2"))?,
+            fp1: FeaturePropagation::new(3, &widths(f2 + cfg.in_channels, &cfg.fp1), vb.pp("fp1"))?,
+        })
+    }
+
+    /// Clouds of `sizes` points (features (ΣN, C) at `pos`) → per-point features (ΣN, C') and the global
+    /// feature of each cloud (B, C_g).
+    pub fn forward_t(
+        &self,
+        x: &Tensor,
+        pos: &[[f32; 3]],
+        sizes: &[usize],
+        train: bool,
+    ) -> Result<(Tensor, Tensor)> {
+        let (p1, s1, x1) = self.sa1.forward_batch_t(x, pos, sizes, train)?;
+        let (p2, s2, x2) = self.sa2.forward_batch_t(&x1, &p1, &s1, train)?;
+        let g = self.sa3.forward_batch_t(&x2, &p2, &s2, train)?;
+        // The global feature sits at each cloud's origin-free "centre": with k = 1 it is broadcast to every point.
+        let origins = vec![[0f32; 3]; sizes.len()];
+        let ones = vec![1usize; sizes.len()];
+        let h3 = self
+            .fp3
+            .forward_batch_t(&g, &origins, &ones, &x2, &p2, &s2, train)?;
+        let h2 = self
+            .fp2
+            .forward_batch_t(&h3, &p2, &s2, &x1, &p1, &s1, train)?;
+        let h1 = self
+            .fp1
+            .forward_batch_t(&h2, &p1, &s1, x, pos, sizes, train)?;
+        Ok((h1, g))
+    }
+}

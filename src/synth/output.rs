@@ -4,7 +4,7 @@
 use std::path::Path;
 
 use crate::data::vrfolding::{sample_key, Frame, Mesh, SampleAttrs, Writer};
-use crate::data::Category;
+use crate::data::{Category, WindingVolume};
 use crate::synth::garment::canonical_box;
 use crate::synth::SynthVideo;
 use crate::Result;
@@ -54,10 +54,26 @@ pub fn write_root(root: &Path, category: Category, videos: &[SynthVideo]) -> Res
     Ok(())
 }
 
-/// Writes every frame of `video`.
+/// Resolution of the winding-number volume written per instance (GarmentNets' target; the original's is 128³,
+/// 64³ keeps a generated root small and matches the `tiny()` decoding grid).
+pub const WINDING_VOLUME_RES: usize = 64;
+
+/// Writes every frame of `video`, and its instance's winding-number volume
+/// (`instances/<id>/volume/nocs_winding_number_field/64`) unless the root already has it.
 pub fn write_video(w: &mut Writer, video: &SynthVideo) -> Result<()> {
-    for f in to_frames(video) {
-        w.write_frame(&f)?;
+    let frames = to_frames(video);
+    for f in &frames {
+        w.write_frame(f)?;
+    }
+    if let Some(f) = frames.first() {
+        let instance = crate::data::vrfolding::parse_sample_key(&f.key)?
+            .instance
+            .to_string();
+        if !w.has_winding_volume(&instance) {
+            let v =
+                WindingVolume::from_mesh(&f.mesh.nocs_verts, &f.mesh.faces, WINDING_VOLUME_RES)?;
+            w.write_winding_volume(&instance, &v)?;
+        }
     }
     Ok(())
 }

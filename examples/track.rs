@@ -53,6 +53,9 @@ struct Args {
     exact_gt: bool,
     #[arg(long, default_value = "out/track")]
     out: PathBuf,
+    /// Skip GarmentNets' surface reconstruction (marching cubes each frame, ≈ 1 s on 2 cores).
+    #[arg(long)]
+    no_surface: bool,
     /// Run on the CPU even when built with CUDA.
     #[arg(long)]
     cpu: bool,
@@ -139,7 +142,7 @@ fn main() -> Result<()> {
         None => opts,
     };
     // Models that reconstruct a surface (GarmentNets' marching cubes) draw it in a fourth panel.
-    model.set_surface_extraction(true);
+    model.set_surface_extraction(!args.no_surface);
     let run = track_video(&ds, video, model.as_mut(), &opts)?;
     let report = run.report();
 

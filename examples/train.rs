@@ -78,6 +78,10 @@ struct Args {
     /// frozen) gets the rest.
     #[arg(long, default_value_t = 0.4)]
     stage1_share: f64,
+    /// Two-stage models: train only this stage (`canonical` or `volume`), with the whole budget — e.g.
+    /// `--resume CKPT --only-stage volume` to continue stage 2 of a checkpoint.
+    #[arg(long)]
+    only_stage: Option<String>,
 }
 
 /// What the trainer needs of a model of the zoo.
@@ -345,7 +349,7 @@ fn run<M: Zoo>(args: Args) -> Result<()> {
         data,
         command: &format!("cargo run --release --example train -- {}", command.split_once(' ').map_or("", |c| c.1)),
         report: &report,
-        stages: if reports.len() > 1 { reports.clone() } else { Vec::new() },
+        stages: if stages.len() > 1 { reports.clone() } else { Vec::new() },
         parameters,
         hardware: format!("CPU, {} threads", rayon::current_num_threads()),
         metrics: summary.as_ref(),

@@ -228,3 +228,61 @@ fn generated_roots_store_each_instances_winding_volume() {
     assert_eq!(served.res, r);
     assert_eq!(served.values, stored.values);
 }
+
+#[test]
+fn canonical_yaw_makes_the_estimate_independent_of_the_garments_yaw() {
+    use gaptdar::data::sample::rotate_y;
+    let ds = fixture();
+    let cfg = test_config();
+    assert!(cfg.canonical_yaw);
+    let (net, _) = model(&cfg);
+    let batch = pair_batch(&ds, 1, net.pair_sizes(), 5, false).unwrap();
+    let queries = &batch.gt_mesh_nocs;
+    let logits = |m: &GarmentNets, pos: &[[f32; 3]]| -> Vec<f32> {
+        m.canonical(pos, &batch.rgb2, 1, false)
+            .unwrap()
+            .logits
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap()
+    };
+    let max_diff = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max)
+    };
+    let (l0, a) = (
+        logits(&net, &batch.pos2),
+        net.infer(&batch.pos2, &batch.rgb2, queries, false).unwrap(),
+    );
+    // Without it the network sees the turn (an untrained network only faintly: compare against that).
+    let mut plain = cfg.clone();
+    plain.canonical_yaw = false;
+    let (m2, _) = model(&plain);
+    let seen = max_diff(
+        &logits(&m2, &batch.pos2),
+        &logits(&m2, &rotate_y(&batch.pos2, 1.3)),
+    );
+    assert!(seen > 1e-5, "logits differ by only {seen}");
+    for angle in [0.7f32, 2.9, -1.6] {
+        let turned = rotate_y(&batch.pos2, angle);
+        // The same canonical estimate (logits equal up to float rounding) ...
+        let d = max_diff(&l0, &logits(&net, &turned));
+        eprintln!("angle {angle}: {d} (without canonical yaw: {seen})");
+        assert!(
+            d * 20.0 < seen,
+            "angle {angle}: logits differ by {d}, without canonical yaw {seen}"
+        );
+        // ... and the complete garment turned with the input.
+        let b = net.infer(&turned, &batch.rgb2, queries, false).unwrap();
+        let want = rotate_y(&a.mesh_points, angle);
+        let err = want
+            .iter()
+            .zip(&b.mesh_points)
+            .map(|(w, g)| (0..3).map(|k| (w[k] - g[k]).abs()).fold(0f32, f32::max))
+            .fold(0f32, f32::max);
+        assert!(err < 1e-4, "angle {angle}: positions differ by {err} m");
+    }
+}

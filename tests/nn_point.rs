@@ -446,3 +446,75 @@ fn fusion_transformer_shares_self_attention_and_is_seeded() {
     let e = flat(&t2.forward_t(&f1, &p1, &f2, &p2, false).unwrap());
     assert_ne!(a, e, "dropout is active in training");
 }
+
+#[test]
+fn batched_pointnet2_equals_per_cloud_runs_and_has_fd_gradients() {
+    let cfg = PointNet2Config {
+        in_channels: 3,
+        sa1: SaLevel {
+            ratio: 0.5,
+            radius: 0.3,
+            k: 8,
+            mlp: vec![8, 8],
+        },
+        sa2: SaLevel {
+            ratio: 0.5,
+            radius: 0.5,
+            k: 8,
+            mlp: vec![8, 16],
+        },
+        global_mlp: vec![16],
+        fp3: vec![8],
+        fp2: vec![8],
+        fp1: vec![8],
+    };
+    let vm = VarMap::new();
+    let net = PointNet2::new(&cfg, VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu)).unwrap();
+    seed_vars(&vm, 41, 0.6);
+    let (pa, pb) = (pts(30, 40), pts(31, 25));
+    let mut r = rng(32);
+    let (xa, xb) = (
+        rand_t(&mut r, &[40, 3], DType::F64),
+        rand_t(&mut r, &[25, 3], DType::F64),
+    );
+    let x = Tensor::cat(&[&xa, &xb], 0).unwrap();
+    let pos: Vec<[f32; 3]> = pa.iter().chain(&pb).copied().collect();
+    // Eval mode: BatchNorm uses running statistics, so batching must not change any row.
+    let (h, g) = net.forward_t(&x, &pos, &[40, 25], false).unwrap();
+    assert_eq!(h.dims(), &[65, 8]);
+    assert_eq!(g.dims(), &[2, 16]);
+    let (ha, ga) = net.forward_t(&xa, &pa, &[40], false).unwrap();
+    let (hb, gb) = net.forward_t(&xb, &pb, &[25], false).unwrap();
+    let hv = flat(&h);
+    assert!(rel_err(&hv[..40 * 8], &flat(&ha)) < 1e-12);
+    assert!(rel_err(&hv[40 * 8..], &flat(&hb)) < 1e-12);
+    let gv = flat(&g);
+    assert!(rel_err(&gv[..16], &flat(&ga)) < 1e-12);
+    assert!(rel_err(&gv[16..], &flat(&gb)) < 1e-12);
+    // The second cloud's features do not reach the first cloud's outputs.
+    let xb2 = (xb.clone() + 1.0).unwrap();
+    let (h2, _) = net
+        .forward_t(
+            &Tensor::cat(&[&xa, &xb2], 0).unwrap(),
+            &pos,
+            &[40, 25],
+            false,
+        )
+        .unwrap();
+    assert_eq!(flat(&h2)[..40 * 8], hv[..40 * 8]);
+    // Gradients with respect to the input features against f64 finite differences.
+    let xvar = var(x);
+    let e = grad_check(
+        &[xvar.clone()],
+        &|| {
+            net.forward_t(xvar.as_tensor(), &pos, &[40, 25], false)
+                .unwrap()
+                .0
+        },
+        30,
+        12,
+    );
+    assert!(e < 1e-6, "pointnet2 fd {e}");
+    // Bad cloud sizes are typed errors.
+    assert!(net.forward_t(&xa, &pa, &[30], false).is_err());
+}

@@ -21,6 +21,7 @@
 //! are plain linear maps (the original ends them in ReLU + BatchNorm). The grip-point head is left out: its
 //! prediction is unused (and mis-decoded) in the original evaluation.
 
+use crate::data::sample::rotate_y;
 use crate::geom::marching_cubes::{
     gaussian_gradient_magnitude, marching_cubes, remove_faces_below,
 };
@@ -71,6 +72,18 @@ pub struct Config {
     /// frame's centroid, added back to the warp output, since VR-Folding's world frame puts the garment anywhere
     /// on the table (the same decision as GarmentTracking's `warp_centered`).
     pub centered: bool,
+    /// Not in the original: each frame is also turned about the vertical (Y) axis so that the principal axis of
+    /// its points' horizontal spread lies along +x (the sign fixed by a positive third moment), and the warp output
+    /// is turned back. VR-Folding garments lie on the table at any yaw, and one frame carries no memory of it
+    /// (docs/models.md, "GarmentNets", run GN1: without it stage 1 learns only the marginal NOCS in 15 minutes).
+    #[serde(default)]
+    pub canonical_yaw: bool,
+    /// Not in the original: each point's local (centred, turned) position joins its RGB as an input feature, as
+    /// PointNet++'s own segmentation networks feed normalised xyz. The set abstractions see only relative
+    /// positions, so without it a point's feature knows its neighbourhood's shape but not where on the garment it
+    /// lies (docs/models.md, "GarmentNets", run GN2).
+    #[serde(default)]
+    pub xyz_features: bool,
     /// Grid on which the winding number is decoded for marching cubes (128 in the original).
     pub surface_resolution: usize,
     /// Iso-level of the surface (0.5).
@@ -105,6 +118,8 @@ impl Config {
                 resolution: 128,
             },
             centered: false,
+            canonical_yaw: false,
+            xyz_features: false,
             surface_resolution: 128,
             surface_level: 0.5,
             hole_gradient_threshold: Some(0.13),
@@ -122,7 +137,7 @@ impl Config {
             num_mesh_queries: 2000,
             voxel_size: 0.005,
             pointnet2: PointNet2Config {
-                in_channels: 3,
+                in_channels: 6,
                 sa1: SaLevel {
                     ratio: 0.5,
                     radius: 0.05,
@@ -160,6 +175,8 @@ impl Config {
                 resolution: 64,
             },
             centered: true,
+            canonical_yaw: true,
+            xyz_features: true,
             surface_resolution: 64,
             surface_level: 0.5,
             hole_gradient_threshold: None,
@@ -195,8 +212,16 @@ impl Config {
         if !(0.0..1.0).contains(&self.dropout) {
             return bad(format!("dropout {} must be in [0, 1)", self.dropout));
         }
-        if self.pointnet2.in_channels != 3 {
-            return bad("the point features are RGB: pointnet2.in_channels must be 3".into());
+        let want = if self.xyz_features { 6 } else { 3 };
+        if self.pointnet2.in_channels != want {
+            return bad(format!(
+                "the point features are RGB{}: pointnet2.in_channels must be {want}",
+                if self.xyz_features {
+                    " + local xyz"
+                } else {
+                    ""
+                }
+            ));
         }
         Ok(())
     }
@@ -280,11 +305,20 @@ impl CanonicalNet {
         train: bool,
     ) -> Result<Canonical> {
         let n = pos.len() / b;
-        let x = Tensor::from_vec(
+        let mut x = Tensor::from_vec(
             rgb.iter().flatten().copied().collect::<Vec<f32>>(),
             (b * n, 3),
             dev,
         )?;
+        if cfg.xyz_features {
+            // (B·N, 3) local positions beside the colours
+            let p = Tensor::from_vec(
+                pos.iter().flatten().copied().collect::<Vec<f32>>(),
+                (b * n, 3),
+                dev,
+            )?;
+            x = Tensor::cat(&[&x, &p], 1)?;
+        }
         let (h, _global) = self.backbone.forward_t(&x, pos, &vec![n; b], train)?;
         // Linear → ReLU → Dropout → Linear → Dropout: the 128-d per-point feature.
         let h = self
@@ -412,29 +446,80 @@ pub struct GarmentNets {
     device: Device,
 }
 
-/// Rows minus each cloud's centroid where `on`, and the centroids (zeros where off).
-fn centre(pos: &[[f32; 3]], b: usize, on: bool) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+/// Where a frame's local coordinates sit in the world: its centroid and its yaw about +Y.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct LocalFrame {
+    pub centroid: [f32; 3],
+    pub yaw: f32,
+}
+
+impl LocalFrame {
+    /// `p · M` with this matrix turns row vectors as [`rotate_y`] by `angle`.
+    fn rotation_rows(angle: f32) -> [[f32; 3]; 3] {
+        let (s, c) = angle.sin_cos();
+        [[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]]
+    }
+}
+
+/// Each cloud's local frame (centroid if `centered`, principal-axis yaw if `canonical_yaw`) and the points in it.
+pub fn local_frames(
+    pos: &[[f32; 3]],
+    b: usize,
+    centered: bool,
+    canonical_yaw: bool,
+) -> (Vec<[f32; 3]>, Vec<LocalFrame>) {
     let n = pos.len() / b.max(1);
-    let centroids: Vec<[f32; 3]> = (0..b)
-        .map(|i| {
-            let mut c = [0f32; 3];
-            if on {
-                for p in &pos[i * n..(i + 1) * n] {
-                    (0..3).for_each(|k| c[k] += p[k] / n as f32);
-                }
+    let mut local = Vec::with_capacity(pos.len());
+    let mut frames = Vec::with_capacity(b);
+    for cloud in pos.chunks(n.max(1)).take(b) {
+        let mut c = [0f32; 3];
+        if centered || canonical_yaw {
+            for p in cloud {
+                (0..3).for_each(|k| c[k] += p[k] / n as f32);
             }
+        }
+        let shifted: Vec<[f32; 3]> = cloud
+            .iter()
+            .map(|p| [p[0] - c[0], p[1] - c[1], p[2] - c[2]])
+            .collect();
+        let mut yaw = 0.0;
+        if canonical_yaw {
+            let (mut sxx, mut szz, mut sxz) = (0f64, 0f64, 0f64);
+            for p in &shifted {
+                let (x, z) = (f64::from(p[0]), f64::from(p[2]));
+                sxx += x * x;
+                szz += z * z;
+                sxz += x * z;
+            }
+            // Principal direction (cos φ, sin φ) in (x, z); rotate_y(·, φ) takes it to +x.
+            yaw = (0.5 * (2.0 * sxz).atan2(sxx - szz)) as f32;
+            let third: f64 = rotate_y(&shifted, yaw)
+                .iter()
+                .map(|p| f64::from(p[0]).powi(3))
+                .sum();
+            if third < 0.0 {
+                yaw += std::f32::consts::PI;
+            }
+        }
+        let turned = if canonical_yaw {
+            rotate_y(&shifted, yaw)
+        } else {
+            shifted
+        };
+        // Uncentred frames keep world coordinates (the centroid only served the yaw).
+        let centroid = if centered || canonical_yaw {
             c
-        })
-        .collect();
-    let centred = pos
-        .iter()
-        .enumerate()
-        .map(|(i, p)| {
-            let c = centroids[i / n];
-            [p[0] - c[0], p[1] - c[1], p[2] - c[2]]
-        })
-        .collect();
-    (centred, centroids)
+        } else {
+            [0.0; 3]
+        };
+        if !centered && !canonical_yaw {
+            local.extend_from_slice(cloud);
+        } else {
+            local.extend(turned);
+        }
+        frames.push(LocalFrame { centroid, yaw });
+    }
+    (local, frames)
 }
 
 fn check_rows(name: &str, v: &[[f32; 3]], want: usize) -> Result<()> {
@@ -506,9 +591,9 @@ impl GarmentNets {
         let n = self.cfg.num_points;
         check_rows("points", pos, b * n)?;
         check_rows("colours", rgb, b * n)?;
-        let (centred, _) = centre(pos, b, self.cfg.centered);
+        let (local, _) = local_frames(pos, b, self.cfg.centered, self.cfg.canonical_yaw);
         self.canonical
-            .forward(&self.cfg, &centred, rgb, b, &self.device, train)
+            .forward(&self.cfg, &local, rgb, b, &self.device, train)
     }
 
     /// Stage 2's feature volume from stage 1's (detached) output: points placed at their argmax NOCS.
@@ -518,22 +603,22 @@ impl GarmentNets {
         pos: &[[f32; 3]],
         b: usize,
         train: bool,
-    ) -> Result<(Tensor, Vec<[f32; 3]>)> {
+    ) -> Result<(Tensor, Vec<LocalFrame>)> {
         let logits = c.logits.detach();
         let nocs = to_rows(&decode_bins(&logits)?)?;
         let confidence = bin_confidence(&logits)?;
-        let (centred, centroids) = centre(pos, b, self.cfg.centered);
+        let (local, frames) = local_frames(pos, b, self.cfg.centered, self.cfg.canonical_yaw);
         let v = self.volume.volume(
             &self.cfg,
             &c.features.detach(),
             &nocs,
             &confidence,
-            &centred,
+            &local,
             b,
             &self.device,
             train,
         )?;
-        Ok((v, centroids))
+        Ok((v, frames))
     }
 
     /// Winding numbers (B, Q) at NOCS queries (B·Q rows).
@@ -547,20 +632,30 @@ impl GarmentNets {
         Ok(self.volume.wnf_decoder.forward_t(&f, train)?.squeeze(2)?)
     }
 
-    /// Task-space positions (B, Q, 3) of NOCS queries (B·Q rows); `centroids` undo the centring.
+    /// Task-space positions (B, Q, 3) of NOCS queries (B·Q rows); `frames` take the decoder's local output back
+    /// to the world (turn by −yaw, add the centroid).
     pub fn warp(
         &self,
         volume: &Tensor,
         queries: &[[f32; 3]],
-        centroids: &[[f32; 3]],
+        frames: &[LocalFrame],
         train: bool,
     ) -> Result<Tensor> {
         let b = volume.dim(0)?;
         let q = queries.len() / b.max(1);
         let f = self.volume.read(volume, queries, &self.device)?;
+        // (B, Q, 3) in each frame's local coordinates
         let out = self.volume.warp_decoder.forward_t(&f, train)?;
-        let shift = rows(centroids, b, &self.device)?;
-        Ok(out.broadcast_add(&shift.broadcast_as((b, q, 3))?)?)
+        let rot: Vec<f32> = frames
+            .iter()
+            .flat_map(|fr| LocalFrame::rotation_rows(-fr.yaw).into_iter().flatten())
+            .collect();
+        let rot = Tensor::from_vec(rot, (b, 3, 3), &self.device)?;
+        let shift: Vec<[f32; 3]> = frames.iter().map(|fr| fr.centroid).collect();
+        let shift = rows(&shift, b, &self.device)?;
+        Ok(out
+            .matmul(&rot)?
+            .broadcast_add(&shift.broadcast_as((b, q, 3))?)?)
     }
 
     /// The training loss of the current [`Stage`] on frame k+1 of each pair (GarmentNets sees one frame).
@@ -599,11 +694,11 @@ impl GarmentNets {
                 )?;
                 // Stage 1 frozen: eval mode, and its outputs detached.
                 let c = self.canonical(&x.pos2, &x.rgb2, b, false)?;
-                let (volume, centroids) = self.feature_volume(&c, &x.pos2, b, true)?;
+                let (volume, frames) = self.feature_volume(&c, &x.pos2, b, true)?;
                 let wnf = self.winding_number(&volume, &x.volume_queries, true)?;
                 let wnf_gt = Tensor::from_vec(x.volume_wnf.clone(), (b, q), &self.device)?;
                 let wnf_mse = candle_nn::loss::mse(&wnf, &wnf_gt)?;
-                let warped = self.warp(&volume, &x.gt_mesh_nocs, &centroids, true)?;
+                let warped = self.warp(&volume, &x.gt_mesh_nocs, &frames, true)?;
                 let warp_mse =
                     candle_nn::loss::mse(&warped, &rows(&x.gt_mesh_points, b, &self.device)?)?;
                 let total = ((&wnf_mse * w_wnf)? + (&warp_mse * w_warp)?)?;
@@ -629,10 +724,10 @@ impl GarmentNets {
         let c = self.canonical(pos, rgb, 1, false)?;
         let nocs = to_rows(&decode_bins(&c.logits)?)?;
         let confidence = to_rows(&bin_confidence(&c.logits)?)?;
-        let (volume, centroids) = self.feature_volume(&c, pos, 1, false)?;
-        let mesh_points = to_rows(&self.warp(&volume, mesh_nocs, &centroids, false)?)?;
+        let (volume, frames) = self.feature_volume(&c, pos, 1, false)?;
+        let mesh_points = to_rows(&self.warp(&volume, mesh_nocs, &frames, false)?)?;
         let surface = if surface {
-            Some(self.surface(&volume, &centroids)?)
+            Some(self.surface(&volume, &frames)?)
         } else {
             None
         };
@@ -663,7 +758,7 @@ impl GarmentNets {
     }
 
     /// Marching cubes on the decoded field, the optional hole filter, and the warp field at every vertex.
-    fn surface(&self, volume: &Tensor, centroids: &[[f32; 3]]) -> Result<Surface> {
+    fn surface(&self, volume: &Tensor, frames: &[LocalFrame]) -> Result<Surface> {
         let r = self.cfg.surface_resolution;
         let field = self.decode_field(volume)?;
         let step = 1.0 / (r - 1) as f32;
@@ -691,7 +786,7 @@ impl GarmentNets {
         let verts = if nocs.is_empty() {
             Vec::new()
         } else {
-            to_rows(&self.warp(volume, &nocs, centroids, false)?)?
+            to_rows(&self.warp(volume, &nocs, frames, false)?)?
         };
         Ok(Surface {
             mesh: TriMesh {

@@ -79,8 +79,8 @@ fn check_summary(
 
 #[test]
 fn garmenttracking_shirt_meets_its_thresholds() {
-    // Measured: D_nocs 26.12 cm, D_corr 17.82 cm, D_chamf 8.09 cm over 11 frames.
-    check("garmenttracking-shirt", 32.65, 22.28, 10.12);
+    // Measured: D_nocs 28.57 cm, D_corr 16.96 cm, D_chamf 5.24 cm over 11 frames (run C4).
+    check("garmenttracking-shirt", 35.71, 21.20, 6.55);
 }
 
 #[test]

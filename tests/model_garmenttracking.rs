@@ -185,3 +185,51 @@ fn search_prior_widens_the_search_embedding() {
         other => panic!("expected WeightsMismatch, got {other:?}"),
     }
 }
+
+#[test]
+fn canonical_yaw_makes_the_loss_independent_of_the_garments_yaw() {
+    use gaptdar::data::sample::rotate_y;
+    let ds = fixture();
+    let loss = |cfg: &Config, angle: f32| -> f32 {
+        let vm = VarMap::new();
+        let m = GarmentTracking::new(cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu))
+            .unwrap();
+        // Identical weights for every call: fill every variable deterministically, in name order.
+        let data = vm.data().lock().unwrap();
+        let mut named: Vec<_> = data.iter().collect();
+        named.sort_by(|a, b| a.0.cmp(b.0));
+        for (i, (_, v)) in named.iter().enumerate() {
+            let n = v.elem_count();
+            let vals: Vec<f32> = (0..n)
+                .map(|j| (((j * 31 + i * 17) % 97) as f32 / 97.0 - 0.5) * 0.2)
+                .collect();
+            v.set(&candle_core::Tensor::from_vec(vals, v.shape(), &Device::Cpu).unwrap())
+                .unwrap();
+        }
+        let mut b = pair_batch(&ds, 1, cfg);
+        b.pos1 = rotate_y(&b.pos1, angle);
+        b.pos2 = rotate_y(&b.pos2, angle);
+        b.gt_mesh_points = rotate_y(&b.gt_mesh_points, angle);
+        m.forward_train(&b)
+            .unwrap()
+            .total
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    let cfg = test_config();
+    assert!(cfg.canonical_yaw);
+    // Without it a turn changes the loss (faintly, with these weights: compare against that).
+    let mut plain = cfg.clone();
+    plain.canonical_yaw = false;
+    let seen = (loss(&plain, 0.0) - loss(&plain, 0.9)).abs();
+    assert!(seen > 0.0);
+    let base = loss(&cfg, 0.0);
+    for angle in [0.9f32, -2.2] {
+        let d = (loss(&cfg, angle) - base).abs();
+        eprintln!("angle {angle}: {d} (without canonical yaw: {seen})");
+        assert!(
+            d * 10.0 < seen,
+            "angle {angle}: loss moves by {d}, without canonical yaw by {seen}"
+        );
+    }
+}

@@ -9,6 +9,7 @@
 pub mod gt_plane;
 pub mod io;
 pub mod knn;
+pub mod local_frame;
 pub mod marching_cubes;
 pub mod plane;
 pub mod prealign;

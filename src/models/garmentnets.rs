@@ -21,7 +21,7 @@
 //! are plain linear maps (the original ends them in ReLU + BatchNorm). The grip-point head is left out: its
 //! prediction is unused (and mis-decoded) in the original evaluation.
 
-use crate::data::sample::rotate_y;
+use crate::geom::local_frame::LocalFrame;
 use crate::geom::marching_cubes::{
     gaussian_gradient_magnitude, marching_cubes, remove_faces_below,
 };
@@ -446,21 +446,6 @@ pub struct GarmentNets {
     device: Device,
 }
 
-/// Where a frame's local coordinates sit in the world: its centroid and its yaw about +Y.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct LocalFrame {
-    pub centroid: [f32; 3],
-    pub yaw: f32,
-}
-
-impl LocalFrame {
-    /// `p · M` with this matrix turns row vectors as [`rotate_y`] by `angle`.
-    fn rotation_rows(angle: f32) -> [[f32; 3]; 3] {
-        let (s, c) = angle.sin_cos();
-        [[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]]
-    }
-}
-
 /// Each cloud's local frame (centroid if `centered`, principal-axis yaw if `canonical_yaw`) and the points in it.
 pub fn local_frames(
     pos: &[[f32; 3]],
@@ -472,52 +457,9 @@ pub fn local_frames(
     let mut local = Vec::with_capacity(pos.len());
     let mut frames = Vec::with_capacity(b);
     for cloud in pos.chunks(n.max(1)).take(b) {
-        let mut c = [0f32; 3];
-        if centered || canonical_yaw {
-            for p in cloud {
-                (0..3).for_each(|k| c[k] += p[k] / n as f32);
-            }
-        }
-        let shifted: Vec<[f32; 3]> = cloud
-            .iter()
-            .map(|p| [p[0] - c[0], p[1] - c[1], p[2] - c[2]])
-            .collect();
-        let mut yaw = 0.0;
-        if canonical_yaw {
-            let (mut sxx, mut szz, mut sxz) = (0f64, 0f64, 0f64);
-            for p in &shifted {
-                let (x, z) = (f64::from(p[0]), f64::from(p[2]));
-                sxx += x * x;
-                szz += z * z;
-                sxz += x * z;
-            }
-            // Principal direction (cos φ, sin φ) in (x, z); rotate_y(·, φ) takes it to +x.
-            yaw = (0.5 * (2.0 * sxz).atan2(sxx - szz)) as f32;
-            let third: f64 = rotate_y(&shifted, yaw)
-                .iter()
-                .map(|p| f64::from(p[0]).powi(3))
-                .sum();
-            if third < 0.0 {
-                yaw += std::f32::consts::PI;
-            }
-        }
-        let turned = if canonical_yaw {
-            rotate_y(&shifted, yaw)
-        } else {
-            shifted
-        };
-        // Uncentred frames keep world coordinates (the centroid only served the yaw).
-        let centroid = if centered || canonical_yaw {
-            c
-        } else {
-            [0.0; 3]
-        };
-        if !centered && !canonical_yaw {
-            local.extend_from_slice(cloud);
-        } else {
-            local.extend(turned);
-        }
-        frames.push(LocalFrame { centroid, yaw });
+        let f = LocalFrame::fit(cloud, centered, canonical_yaw);
+        local.extend(f.to_local(cloud));
+        frames.push(f);
     }
     (local, frames)
 }

@@ -18,6 +18,7 @@
 //! (NOCS z); here each query axis samples its own axis. Checkpoints of the original code therefore do not load.
 
 use crate::geom::knn::propagate;
+use crate::geom::local_frame::LocalFrame;
 use crate::nn::attention::FusionTransformer;
 use crate::nn::dense3d::{UNet3D, UNet3DConfig};
 use crate::nn::grid::{grid_index, scatter_max_volume, trilinear_sample};
@@ -197,6 +198,13 @@ pub struct Config {
     /// back (docs/models.md, "Decisions"). Off in `paper()`, on in `tiny()`.
     #[serde(default)]
     pub warp_centered: bool,
+    /// Not in the released code: both frames of a pair are taken into frame k+1's local frame on the table (its
+    /// centroid, and the yaw that puts the principal axis of its horizontal spread along +x,
+    /// [`crate::geom::local_frame`]) before the network, and the warp output back to the world. Garments lie on the
+    /// table at any yaw; without it the warp field must learn rotation equivariance (docs/models.md, run C4).
+    /// Off in `paper()`, on in `tiny()`.
+    #[serde(default)]
+    pub canonical_yaw: bool,
     /// Loss weights: CE, refined CE, mesh NOCS MSE, warp MSE.
     pub loss_weights: [f64; 4],
 }
@@ -212,6 +220,7 @@ impl Config {
             unet: UNet3DConfig::paper(),
             warp_hidden: [256, 256],
             warp_centered: false,
+            canonical_yaw: false,
             loss_weights: [1.0, 1.0, 10.0, 10.0],
         }
     }
@@ -233,6 +242,7 @@ impl Config {
             },
             warp_hidden: [64, 64],
             warp_centered: true,
+            canonical_yaw: true,
             loss_weights: [1.0, 1.0, 10.0, 10.0],
         }
     }
@@ -788,9 +798,41 @@ impl GarmentTracking {
         )
     }
 
+    /// The batch in each pair's local frame (frame k+1's, [`Config::canonical_yaw`]), and the frames; the batch
+    /// itself and world frames when the option is off.
+    pub fn localise(&self, x: &Batch) -> (Batch, Vec<LocalFrame>) {
+        let b = x.batch_size.max(1);
+        if !self.cfg.canonical_yaw {
+            return (x.clone(), vec![LocalFrame::WORLD; b]);
+        }
+        let n = x.pos2.len() / b;
+        let frames: Vec<LocalFrame> = x
+            .pos2
+            .chunks(n.max(1))
+            .take(b)
+            .map(|c| LocalFrame::fit(c, true, true))
+            .collect();
+        let per_pair = |rows: &[[f32; 3]]| -> Vec<[f32; 3]> {
+            let m = rows.len() / b;
+            rows.chunks(m.max(1))
+                .zip(&frames)
+                .flat_map(|(c, f)| f.to_local(c))
+                .collect()
+        };
+        let mut y = x.clone();
+        y.pos1 = per_pair(&x.pos1);
+        y.pos2 = per_pair(&x.pos2);
+        if !x.gt_mesh_points.is_empty() {
+            y.gt_mesh_points = per_pair(&x.gt_mesh_points);
+        }
+        (y, frames)
+    }
+
     /// The training loss, stage 3 teacher-forced with GT point and mesh NOCS.
     pub fn forward_train(&self, x: &Batch) -> Result<Losses> {
         check_batch(x, &self.cfg.fusion, true)?;
+        let (x, _) = self.localise(x);
+        let x = &x;
         let out = self.forward(x, true)?;
         let b = x.batch_size;
         let [ce, rce, mesh] = self.fusion.losses(&out, x)?;
@@ -820,6 +862,7 @@ impl PoseTracker for GarmentTracking {
 
     fn step(&mut self, obs: &Observation) -> Result<Prediction> {
         let x = self.cfg.fusion.observation_batch(MODEL_NAME, obs)?;
+        let (x, frames) = self.localise(&x);
         let out = self.forward(&x, false)?;
         let nocs = to_rows(&decode_bins(&out.refined_logits)?)?;
         let refined = to_rows(&out.refined_mesh_nocs)?;
@@ -829,8 +872,13 @@ impl PoseTracker for GarmentTracking {
         } else {
             obs.mesh_nocs.to_vec()
         };
-        let mesh_points =
-            to_rows(&self.warp(&out.features, &nocs, obs.points, &queries, false)?)?;
+        let mesh_points = frames[0].to_world(&to_rows(&self.warp(
+            &out.features,
+            &nocs,
+            &x.pos2,
+            &queries,
+            false,
+        )?)?);
         Ok(Prediction {
             nocs,
             mesh_points,

@@ -37,7 +37,7 @@ fn same_len(a: usize, b: usize, what: &str) -> Result<()> {
     Ok(())
 }
 
-/// Maps NOCS in [0,1]³ to the category's canonical metric frame: `(p − 0.5)·L + c`.
+/// Maps NOCS in \[0,1\]³ to the category's canonical metric frame: `(p − 0.5)·L + c`.
 pub fn nocs_to_metric(p: [f32; 3], aabb: &Aabb) -> [f64; 3] {
     let edge = (0..3)
         .map(|k| f64::from(aabb[1][k]) - f64::from(aabb[0][k]))

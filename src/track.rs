@@ -37,7 +37,7 @@ pub struct Observation<'a> {
     pub step: usize,
     /// Frame k+1's sampled points, task space, metres.
     pub points: &'a [[f32; 3]],
-    /// Their colours in [0,1].
+    /// Their colours in \[0,1\].
     pub rgb: &'a [[f32; 3]],
     /// Frame k's sampled points.
     pub prev_points: &'a [[f32; 3]],

@@ -89,7 +89,7 @@ pub struct VolumeSampling {
     /// Queries per frame.
     pub count: usize,
     /// Fraction of them near the surface: an area-weighted point of the canonical mesh plus N(0, σ²) per axis;
-    /// the rest uniform in [0,1]³ (GarmentNets' default is all uniform).
+    /// the rest uniform in \[0,1\]³ (GarmentNets' default is all uniform).
     pub near_surface_fraction: f32,
     /// σ of the near-surface offsets, NOCS units.
     pub near_surface_sigma: f32,

@@ -12,7 +12,7 @@ use std::path::Path;
 pub const PANEL_W: u32 = 320;
 pub const PANEL_H: u32 = 240;
 
-/// NOCS in [0,1]³ as an RGB colour (clamped).
+/// NOCS in \[0,1\]³ as an RGB colour (clamped).
 pub fn nocs_color(n: [f32; 3]) -> [u8; 3] {
     n.map(|c| (c.clamp(0.0, 1.0) * 255.0).round() as u8)
 }

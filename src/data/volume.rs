@@ -11,7 +11,7 @@ use crate::{Error, Result};
 /// The group name of the winding-number field inside `instances/<id>/volume/`.
 pub const WNF_GROUP: &str = "nocs_winding_number_field";
 
-/// A cubic scalar volume over NOCS [0,1]³, sampled at grid points `i / (res − 1)`.
+/// A cubic scalar volume over NOCS \[0,1\]³, sampled at grid points `i / (res − 1)`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct WindingVolume {
     pub res: usize,

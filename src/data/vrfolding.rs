@@ -42,7 +42,7 @@ use std::sync::OnceLock;
 pub struct Mesh {
     /// Task-space (world) positions, metres, Y up.
     pub verts: Vec<[f32; 3]>,
-    /// Canonical positions in [0,1]³; the same in every frame of an instance.
+    /// Canonical positions in \[0,1\]³; the same in every frame of an instance.
     pub nocs_verts: Vec<[f32; 3]>,
     /// Triangles as vertex indices; the topology is fixed per instance.
     pub faces: Vec<[u32; 3]>,
@@ -115,7 +115,7 @@ pub struct Frame {
     pub attrs: SampleAttrs,
     /// World positions of the fused cloud, metres.
     pub points: Vec<[f32; 3]>,
-    /// GT canonical coordinates of each point, [0,1]³.
+    /// GT canonical coordinates of each point, \[0,1\]³.
     pub nocs: Vec<[f32; 3]>,
     pub rgb: Vec<[u8; 3]>,
     /// 0 = garment (foreground), anything else = table/background.

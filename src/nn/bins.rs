@@ -4,7 +4,7 @@
 use crate::Result;
 use candle_core::{DType, Device, Tensor, D};
 
-/// Bin of a NOCS coordinate: `clamp(trunc(p·(bins−1)), 0, bins−1)` (VirtualGrid with grid points on [0,1]).
+/// Bin of a NOCS coordinate: `clamp(trunc(p·(bins−1)), 0, bins−1)` (VirtualGrid with grid points on \[0,1\]).
 pub fn nocs_bin(p: f32, bins: usize) -> usize {
     let b = (p * (bins - 1) as f32).trunc();
     if b.is_nan() {

@@ -5,7 +5,7 @@
 //! [`generate_video`] makes one video in memory; every random choice comes from a ChaCha8 stream seeded by
 //! `(seed, video index)`, so videos can be generated in parallel in any order with identical results.
 //!
-//! Conventions: metres, Y up, the table plane at `y = 0`; NOCS in [0,1]³ with x left→right, y hem→collar,
+//! Conventions: metres, Y up, the table plane at `y = 0`; NOCS in \[0,1\]³ with x left→right, y hem→collar,
 //! z back→front, through one constant box per category ([`garment::canonical_box`]).
 
 pub mod cloth;

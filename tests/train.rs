@@ -82,7 +82,7 @@ fn trains_and_reports() {
     let model =
         GarmentTracking::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
     let opts = TrainOptions {
-        steps: 30,
+        steps: 60,
         batch_size: 2,
         lr: 3e-3,
         warmup_steps: 3,
@@ -93,13 +93,16 @@ fn trains_and_reports() {
     };
     let mut losses = Vec::new();
     let report = train(&model, &vm, &[ds], &opts, |p| losses.push(p.loss)).unwrap();
-    assert_eq!(report.steps, 30);
-    assert_eq!(losses.len(), 30);
+    assert_eq!(report.steps, 60);
+    assert_eq!(losses.len(), 60);
     // The fixture has no val split (2 instances): validation holds out train pairs instead.
     assert!(!report.val_from_split);
     assert_eq!(report.train_pairs + report.val_pairs, 3);
     let early: f32 = losses[..5].iter().sum::<f32>() / 5.0;
-    let late: f32 = losses[25..].iter().sum::<f32>() / 5.0;
+    let late: f32 = losses[55..].iter().sum::<f32>() / 5.0;
+    // Weights start from candle's unseeded initialisation, so the margin must hold for any draw: 60 steps give
+    // 0.50–0.56 over three draws (30 steps gave up to 0.77 and once failed CI).
+    eprintln!("loss {early} -> {late} ({:.2})", late / early);
     assert!(late < early * 0.75, "{early} -> {late}");
     // A wall-clock budget stops early.
     let r = train(

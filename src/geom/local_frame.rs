@@ -101,3 +101,29 @@ impl LocalFrame {
         [[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]]
     }
 }
+
+/// One frame per cloud: `pos` holds `b` clouds of equal size, each fitted as [`LocalFrame::fit`]; returns the points
+/// in their clouds' frames and the frames.
+pub fn fit_clouds(
+    pos: &[[f32; 3]],
+    b: usize,
+    centered: bool,
+    canonical_yaw: bool,
+) -> (Vec<[f32; 3]>, Vec<LocalFrame>) {
+    let n = pos.len() / b.max(1);
+    let frames: Vec<LocalFrame> = pos
+        .chunks(n.max(1))
+        .take(b)
+        .map(|c| LocalFrame::fit(c, centered, canonical_yaw))
+        .collect();
+    (to_local_clouds(pos, &frames), frames)
+}
+
+/// Rows of `frames.len()` equal-sized clouds, each taken into its own frame.
+pub fn to_local_clouds(rows: &[[f32; 3]], frames: &[LocalFrame]) -> Vec<[f32; 3]> {
+    let m = rows.len() / frames.len().max(1);
+    rows.chunks(m.max(1))
+        .zip(frames)
+        .flat_map(|(c, f)| f.to_local(c))
+        .collect()
+}

@@ -21,7 +21,8 @@
 //! are plain linear maps (the original ends them in ReLU + BatchNorm). The grip-point head is left out: its
 //! prediction is unused (and mis-decoded) in the original evaluation.
 
-use crate::geom::local_frame::LocalFrame;
+use crate::geom::knn::check_points;
+use crate::geom::local_frame::{fit_clouds, LocalFrame};
 use crate::geom::marching_cubes::{
     gaussian_gradient_magnitude, marching_cubes, remove_faces_below,
 };
@@ -253,6 +254,9 @@ pub struct Canonical {
     pub logits: Tensor,
     /// (B, N, F) per-point features.
     pub features: Tensor,
+    /// The input points in their frames' local coordinates (B·N rows), and the frames.
+    pub local: Vec<[f32; 3]>,
+    pub frames: Vec<LocalFrame>,
 }
 
 /// One frame's full inference.
@@ -303,7 +307,7 @@ impl CanonicalNet {
         b: usize,
         dev: &Device,
         train: bool,
-    ) -> Result<Canonical> {
+    ) -> Result<(Tensor, Tensor)> {
         let n = pos.len() / b;
         let mut x = Tensor::from_vec(
             rgb.iter().flatten().copied().collect::<Vec<f32>>(),
@@ -330,10 +334,8 @@ impl CanonicalNet {
             .nocs_head
             .forward(&features)?
             .reshape((b, n, cfg.nocs_bins, 3))?;
-        Ok(Canonical {
-            logits,
-            features: features.reshape((b, n, cfg.feature_dim))?,
-        })
+        // (logits (B, N, bins, 3), features (B, N, F))
+        Ok((logits, features.reshape((b, n, cfg.feature_dim))?))
     }
 }
 
@@ -446,24 +448,6 @@ pub struct GarmentNets {
     device: Device,
 }
 
-/// Each cloud's local frame (centroid if `centered`, principal-axis yaw if `canonical_yaw`) and the points in it.
-pub fn local_frames(
-    pos: &[[f32; 3]],
-    b: usize,
-    centered: bool,
-    canonical_yaw: bool,
-) -> (Vec<[f32; 3]>, Vec<LocalFrame>) {
-    let n = pos.len() / b.max(1);
-    let mut local = Vec::with_capacity(pos.len());
-    let mut frames = Vec::with_capacity(b);
-    for cloud in pos.chunks(n.max(1)).take(b) {
-        let f = LocalFrame::fit(cloud, centered, canonical_yaw);
-        local.extend(f.to_local(cloud));
-        frames.push(f);
-    }
-    (local, frames)
-}
-
 fn check_rows(name: &str, v: &[[f32; 3]], want: usize) -> Result<()> {
     if v.len() != want {
         return Err(Error::invalid(format!(
@@ -471,12 +455,10 @@ fn check_rows(name: &str, v: &[[f32; 3]], want: usize) -> Result<()> {
             v.len()
         )));
     }
-    if let Some(i) = v.iter().position(|p| !p.iter().all(|x| x.is_finite())) {
-        return Err(Error::invalid(format!(
-            "garmentnets: {name} row {i} is not finite"
-        )));
+    if v.is_empty() {
+        return Ok(());
     }
-    Ok(())
+    check_points(v, &format!("garmentnets: {name}"))
 }
 
 impl GarmentNets {
@@ -533,34 +515,38 @@ impl GarmentNets {
         let n = self.cfg.num_points;
         check_rows("points", pos, b * n)?;
         check_rows("colours", rgb, b * n)?;
-        let (local, _) = local_frames(pos, b, self.cfg.centered, self.cfg.canonical_yaw);
-        self.canonical
-            .forward(&self.cfg, &local, rgb, b, &self.device, train)
+        let (local, frames) = fit_clouds(pos, b, self.cfg.centered, self.cfg.canonical_yaw);
+        let (logits, features) =
+            self.canonical
+                .forward(&self.cfg, &local, rgb, b, &self.device, train)?;
+        Ok(Canonical {
+            logits,
+            features,
+            local,
+            frames,
+        })
     }
 
     /// Stage 2's feature volume from stage 1's (detached) output: points placed at their argmax NOCS.
+    /// `nocs` and `confidence` (B, N, 3) are the decoded logits, computed once by the caller.
     fn feature_volume(
         &self,
         c: &Canonical,
-        pos: &[[f32; 3]],
-        b: usize,
+        nocs: &[[f32; 3]],
+        confidence: &Tensor,
         train: bool,
-    ) -> Result<(Tensor, Vec<LocalFrame>)> {
-        let logits = c.logits.detach();
-        let nocs = to_rows(&decode_bins(&logits)?)?;
-        let confidence = bin_confidence(&logits)?;
-        let (local, frames) = local_frames(pos, b, self.cfg.centered, self.cfg.canonical_yaw);
-        let v = self.volume.volume(
+    ) -> Result<Tensor> {
+        let b = c.frames.len();
+        self.volume.volume(
             &self.cfg,
             &c.features.detach(),
-            &nocs,
-            &confidence,
-            &local,
+            nocs,
+            &confidence.detach(),
+            &c.local,
             b,
             &self.device,
             train,
-        )?;
-        Ok((v, frames))
+        )
     }
 
     /// Winding numbers (B, Q) at NOCS queries (B·Q rows).
@@ -636,11 +622,13 @@ impl GarmentNets {
                 )?;
                 // Stage 1 frozen: eval mode, and its outputs detached.
                 let c = self.canonical(&x.pos2, &x.rgb2, b, false)?;
-                let (volume, frames) = self.feature_volume(&c, &x.pos2, b, true)?;
+                let nocs = to_rows(&decode_bins(&c.logits)?)?;
+                let volume = self.feature_volume(&c, &nocs, &bin_confidence(&c.logits)?, true)?;
+                let frames = &c.frames;
                 let wnf = self.winding_number(&volume, &x.volume_queries, true)?;
                 let wnf_gt = Tensor::from_vec(x.volume_wnf.clone(), (b, q), &self.device)?;
                 let wnf_mse = candle_nn::loss::mse(&wnf, &wnf_gt)?;
-                let warped = self.warp(&volume, &x.gt_mesh_nocs, &frames, true)?;
+                let warped = self.warp(&volume, &x.gt_mesh_nocs, frames, true)?;
                 let warp_mse =
                     candle_nn::loss::mse(&warped, &rows(&x.gt_mesh_points, b, &self.device)?)?;
                 let total = ((&wnf_mse * w_wnf)? + (&warp_mse * w_warp)?)?;
@@ -665,11 +653,13 @@ impl GarmentNets {
         check_rows("mesh queries", mesh_nocs, mesh_nocs.len())?;
         let c = self.canonical(pos, rgb, 1, false)?;
         let nocs = to_rows(&decode_bins(&c.logits)?)?;
-        let confidence = to_rows(&bin_confidence(&c.logits)?)?;
-        let (volume, frames) = self.feature_volume(&c, pos, 1, false)?;
-        let mesh_points = to_rows(&self.warp(&volume, mesh_nocs, &frames, false)?)?;
+        let confidence = bin_confidence(&c.logits)?;
+        let volume = self.feature_volume(&c, &nocs, &confidence, false)?;
+        let confidence = to_rows(&confidence)?;
+        let frames = &c.frames;
+        let mesh_points = to_rows(&self.warp(&volume, mesh_nocs, frames, false)?)?;
         let surface = if surface {
-            Some(self.surface(&volume, &frames)?)
+            Some(self.surface(&volume, frames)?)
         } else {
             None
         };

@@ -18,7 +18,7 @@
 //! (NOCS z); here each query axis samples its own axis. Checkpoints of the original code therefore do not load.
 
 use crate::geom::knn::propagate;
-use crate::geom::local_frame::LocalFrame;
+use crate::geom::local_frame::{fit_clouds, to_local_clouds, LocalFrame};
 use crate::nn::attention::FusionTransformer;
 use crate::nn::dense3d::{UNet3D, UNet3DConfig};
 use crate::nn::grid::{grid_index, scatter_max_volume, trilinear_sample};
@@ -805,25 +805,12 @@ impl GarmentTracking {
         if !self.cfg.canonical_yaw {
             return (x.clone(), vec![LocalFrame::WORLD; b]);
         }
-        let n = x.pos2.len() / b;
-        let frames: Vec<LocalFrame> = x
-            .pos2
-            .chunks(n.max(1))
-            .take(b)
-            .map(|c| LocalFrame::fit(c, true, true))
-            .collect();
-        let per_pair = |rows: &[[f32; 3]]| -> Vec<[f32; 3]> {
-            let m = rows.len() / b;
-            rows.chunks(m.max(1))
-                .zip(&frames)
-                .flat_map(|(c, f)| f.to_local(c))
-                .collect()
-        };
+        let (pos2, frames) = fit_clouds(&x.pos2, b, true, true);
         let mut y = x.clone();
-        y.pos1 = per_pair(&x.pos1);
-        y.pos2 = per_pair(&x.pos2);
+        y.pos1 = to_local_clouds(&x.pos1, &frames);
+        y.pos2 = pos2;
         if !x.gt_mesh_points.is_empty() {
-            y.gt_mesh_points = per_pair(&x.gt_mesh_points);
+            y.gt_mesh_points = to_local_clouds(&x.gt_mesh_points, &frames);
         }
         (y, frames)
     }

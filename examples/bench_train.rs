@@ -13,7 +13,7 @@ use clap::Parser;
 use gaptdar::data::{Category, Dataset, Task};
 use gaptdar::models::garmenttracking::{Config, GarmentTracking};
 use gaptdar::track::{track_video, TrackOptions};
-use gaptdar::train::{pair_batch, PairBatch, Trainable};
+use gaptdar::train::{pair_batch, Augment, PairBatch, Trainable};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -74,7 +74,13 @@ fn main() -> Result<()> {
         let mut batch = PairBatch::default();
         for i in 0..args.batch_size {
             let k = pairs[(step * args.batch_size + i) % pairs.len()];
-            batch.extend(pair_batch(&ds, k, model.pair_sizes(), step as u64, true)?);
+            batch.extend(pair_batch(
+                &ds,
+                k,
+                model.pair_sizes(),
+                step as u64,
+                Augment::RELEASED,
+            )?);
         }
         let t1 = Instant::now();
         let (loss, _) = model.loss(&batch)?;

@@ -18,7 +18,7 @@ use gaptdar::models::garmenttracking::{Config, FusionConfig, GarmentTracking};
 use gaptdar::track::PoseTracker;
 use gaptdar::track::{track_video, GtCorrespondence, TrackOptions};
 use gaptdar::train::Trainable;
-use gaptdar::train::{model_card, train, CardInfo, TrainOptions};
+use gaptdar::train::{model_card, train, Augment, CardInfo, TrainOptions};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
 
@@ -33,6 +33,10 @@ struct Args {
     /// Config preset: tiny or paper.
     #[arg(long, default_value = "tiny")]
     preset: String,
+    /// Start from this config.json instead of a preset (e.g. an ablation of one field); the model card then names
+    /// the file as the preset.
+    #[arg(long)]
+    config: Option<PathBuf>,
     /// Category roots to train on (repeat for several, e.g. folding and flattening).
     #[arg(long, required = true)]
     data: Vec<PathBuf>,
@@ -65,6 +69,10 @@ struct Args {
     /// Train without the rotation and NOCS-perturbation augmentation.
     #[arg(long)]
     no_augment: bool,
+    /// Scale of the released code's frame-k NOCS perturbation (1 = released: scale U(0.8, 1.2), offset U(0, 0.1);
+    /// 0 = none, the Y rotation kept).
+    #[arg(long, default_value_t = 1.0)]
+    nocs_noise: f32,
     /// Override the preset's attention softmax temperature.
     #[arg(long)]
     attention_temperature: Option<f64>,
@@ -172,7 +180,16 @@ fn main() -> Result<()> {
 }
 
 fn run<M: Zoo>(args: Args) -> Result<()> {
-    let mut cfg = M::preset(&args.preset)?;
+    let (mut cfg, preset) = match &args.config {
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            let cfg: M::Cfg = serde_json::from_str(&text)
+                .with_context(|| format!("{} is not a {} config", p.display(), M::NAME))?;
+            (cfg, format!("custom ({})", p.display()))
+        }
+        None => (M::preset(&args.preset)?, args.preset.clone()),
+    };
     if args.attention_temperature.is_some() || args.search_nocs_prior.is_some() {
         let Some(f) = M::fusion(&mut cfg) else {
             bail!("{} has no fusion stage: --attention-temperature and --search-nocs-prior do not apply", M::NAME);
@@ -205,10 +222,7 @@ fn run<M: Zoo>(args: Args) -> Result<()> {
         let ck = gaptdar::hub::resolve(r)?;
         let stored: M::Cfg = ck.config(M::NAME)?;
         if stored != cfg {
-            bail!(
-                "--resume {r}: its config differs from preset {}",
-                args.preset
-            );
+            bail!("--resume {r}: its config differs from preset {preset}");
         }
         ck.load_weights(&varmap)?;
         eprintln!("resumed from {}", ck.dir.display());
@@ -239,7 +253,14 @@ fn run<M: Zoo>(args: Args) -> Result<()> {
             warmup_steps: args.warmup.min(steps / 2),
             val_every: args.val_every,
             val_pairs: 16,
-            augment: !args.no_augment,
+            augment: Augment {
+                rotate: !args.no_augment,
+                nocs_noise: if args.no_augment {
+                    0.0
+                } else {
+                    args.nocs_noise
+                },
+            },
             seed: args.seed,
         };
         model.set_stage(i);
@@ -344,7 +365,7 @@ fn run<M: Zoo>(args: Args) -> Result<()> {
         .join(" ");
     let card = model_card(&CardInfo {
         model: M::NAME,
-        preset: &args.preset,
+        preset: &preset,
         category,
         data,
         command: &format!("cargo run --release --example train -- {}", command.split_once(' ').map_or("", |c| c.1)),

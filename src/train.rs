@@ -126,13 +126,62 @@ pub fn volume_targets(
     Ok((q, wnf))
 }
 
-/// One pair `(k, k+1)` of `ds` as a batch of one; `augment` switches the rotation and NOCS perturbations.
+/// The training augmentation of a pair: GarmentTracking's Y rotation and frame-k NOCS perturbation.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Augment {
+    /// Turn both frames and the targets by one random angle about Y.
+    pub rotate: bool,
+    /// Scale of the released code's NOCS perturbation ranges (1: scale U(0.8, 1.2), offset U(0, 0.1), on both the
+    /// frame-k NOCS and the mesh queries; 0.25: U(0.95, 1.05), U(0, 0.025); 0: none).
+    pub nocs_noise: f32,
+}
+
+impl Augment {
+    /// No augmentation.
+    pub const NONE: Augment = Augment {
+        rotate: false,
+        nocs_noise: 0.0,
+    };
+    /// The released code's augmentation.
+    pub const RELEASED: Augment = Augment {
+        rotate: true,
+        nocs_noise: 1.0,
+    };
+
+    /// `RELEASED` when true, else `NONE`.
+    pub fn from_flag(on: bool) -> Augment {
+        if on {
+            Augment::RELEASED
+        } else {
+            Augment::NONE
+        }
+    }
+
+    fn is_none(&self) -> bool {
+        !self.rotate && self.nocs_noise == 0.0
+    }
+}
+
+impl std::fmt::Display for Augment {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let (r, n) = (self.rotate, self.nocs_noise);
+        if self.is_none() {
+            write!(f, "none")
+        } else if *self == Augment::RELEASED {
+            write!(f, "released (Y turn, NOCS noise ×1)")
+        } else {
+            write!(f, "{}NOCS noise ×{n}", if r { "Y turn, " } else { "" })
+        }
+    }
+}
+
+/// One pair `(k, k+1)` of `ds` as a batch of one, with `augment` applied.
 pub fn pair_batch(
     ds: &Dataset,
     k: usize,
     sizes: PairSizes,
     seed: u64,
-    augment: bool,
+    augment: Augment,
 ) -> Result<PairBatch> {
     let (f1, f2) = (ds.read_frame(k)?, ds.read_frame(k + 1)?);
     let s1 = sample_frame(
@@ -166,18 +215,21 @@ pub fn pair_batch(
     let mut y_rotation = 0.0;
     let (mut pos1, mut pos2) = (s1.points, s2.points);
     let (mut nocs1, mut mesh_nocs) = (s1.gt_nocs, gt_mesh_nocs.clone());
-    if augment {
+    if !augment.is_none() {
         let mut r = ChaCha8Rng::seed_from_u64(seed.wrapping_add(11));
         let angle = r.random_range(-std::f32::consts::PI..std::f32::consts::PI);
-        pos1 = rotate_y(&pos1, angle);
-        pos2 = rotate_y(&pos2, angle);
-        gt_mesh_points = rotate_y(&gt_mesh_points, angle);
-        y_rotation = angle;
+        if augment.rotate {
+            pos1 = rotate_y(&pos1, angle);
+            pos2 = rotate_y(&pos2, angle);
+            gt_mesh_points = rotate_y(&gt_mesh_points, angle);
+            y_rotation = angle;
+        }
+        let k = augment.nocs_noise;
         let noise = NocsNoise {
-            pc_scale: (0.8, 1.2),
-            pc_offset_max: 0.1,
+            pc_scale: (1.0 - 0.2 * k, 1.0 + 0.2 * k),
+            pc_offset_max: 0.1 * k,
             pc_sigma: 0.0,
-            mesh_scale: (0.8, 1.2),
+            mesh_scale: (1.0 - 0.2 * k, 1.0 + 0.2 * k),
         };
         nocs1 = noise.apply_points(&nocs1, seed.wrapping_add(13));
         mesh_nocs = noise.apply_mesh(&mesh_nocs, seed.wrapping_add(17));
@@ -231,7 +283,7 @@ pub struct TrainOptions {
     pub val_every: usize,
     /// Pairs per validation.
     pub val_pairs: usize,
-    pub augment: bool,
+    pub augment: Augment,
     pub seed: u64,
 }
 
@@ -246,7 +298,7 @@ impl Default for TrainOptions {
             warmup_steps: 100,
             val_every: 200,
             val_pairs: 16,
-            augment: true,
+            augment: Augment::RELEASED,
             seed: 0,
         }
     }
@@ -343,7 +395,14 @@ pub fn train(
         let mut sum = 0.0;
         let n = val_pairs.len().min(opts.val_pairs.max(1));
         for (i, &(r, k)) in val_pairs.iter().take(n).enumerate() {
-            let b = pair_batch(&roots[r], k, sizes, opts.seed.wrapping_add(i as u64), true)?;
+            let b = pair_batch(
+                &roots[r],
+                k,
+                sizes,
+                opts.seed.wrapping_add(i as u64),
+                // The released augmentation whatever the run's, so validation losses compare across runs.
+                Augment::RELEASED,
+            )?;
             sum += model.loss(&b)?.0.to_scalar::<f32>()?;
         }
         Ok(sum / n as f32)

@@ -79,8 +79,8 @@ fn check_summary(
 
 #[test]
 fn garmenttracking_shirt_meets_its_thresholds() {
-    // Measured: D_nocs 28.57 cm, D_corr 16.96 cm, D_chamf 5.24 cm over 11 frames (run C4).
-    check("garmenttracking-shirt", 35.71, 21.20, 6.55);
+    // Measured: D_nocs 27.84 cm, D_corr 11.71 cm, D_chamf 1.98 cm over 11 frames (run C6a).
+    check("garmenttracking-shirt", 34.80, 14.64, 2.48);
 }
 
 #[test]

@@ -6,7 +6,7 @@ use candle_nn::{Optimizer, VarBuilder, VarMap};
 use gaptdar::data::Dataset;
 use gaptdar::models::gaptdar::{Config, Deformation, GaptDar, Projection};
 use gaptdar::track::{track_video, PoseTracker, TrackOptions};
-use gaptdar::train::{pair_batch, PairBatch, Trainable};
+use gaptdar::train::{pair_batch, Augment, PairBatch, Trainable};
 use std::path::PathBuf;
 
 fn fixture() -> Dataset {
@@ -39,7 +39,7 @@ fn overfits_one_pair_and_round_trips_through_a_checkpoint() {
     let mut cfg = test_config();
     cfg.aux_direct_head = false;
     let (model, vm) = model(&cfg);
-    let batch = pair_batch(&ds, 1, model.pair_sizes(), 5, true).unwrap();
+    let batch = pair_batch(&ds, 1, model.pair_sizes(), 5, Augment::RELEASED).unwrap();
     let mut opt = candle_nn::AdamW::new(
         vm.all_vars(),
         candle_nn::ParamsAdamW {
@@ -112,12 +112,12 @@ fn every_ablation_tracks_and_bad_batches_are_typed_errors() {
         assert_eq!(m.name(), "gaptdar");
     }
     // A batch without frame meshes (built by hand) cannot be trained on: the GT planes need them.
-    let mut b = pair_batch(&ds, 1, base.pair_sizes(), 1, false).unwrap();
+    let mut b = pair_batch(&ds, 1, base.pair_sizes(), 1, Augment::NONE).unwrap();
     b.meshes2.clear();
     let e = base.forward_train(&b).unwrap_err();
     assert!(e.to_string().contains("pair_batch"), "{e}");
     // NaN input is refused before the network runs.
-    let mut nan = pair_batch(&ds, 1, base.pair_sizes(), 1, false).unwrap();
+    let mut nan = pair_batch(&ds, 1, base.pair_sizes(), 1, Augment::NONE).unwrap();
     nan.pos2[3][1] = f32::NAN;
     assert!(base
         .forward_train(&nan)

@@ -6,7 +6,7 @@ use candle_nn::{Optimizer, VarBuilder, VarMap};
 use gaptdar::data::{Dataset, WindingVolume};
 use gaptdar::models::garmentnets::{Config, GarmentNets, Stage};
 use gaptdar::track::{track_video, PoseTracker, TrackOptions};
-use gaptdar::train::{pair_batch, Trainable};
+use gaptdar::train::{pair_batch, Augment, Trainable};
 use std::path::PathBuf;
 
 fn fixture_root() -> PathBuf {
@@ -66,7 +66,7 @@ fn both_stages_overfit_one_frame_and_stage_two_leaves_stage_one_alone() {
     let (mut model, vm) = model(&cfg);
 
     // Stage 1: cross-entropy over 64 bins per axis.
-    let batch = pair_batch(&ds, 1, model.pair_sizes(), 5, true).unwrap();
+    let batch = pair_batch(&ds, 1, model.pair_sizes(), 5, Augment::RELEASED).unwrap();
     assert!(
         batch.volume_queries.is_empty(),
         "stage 1 draws no volume targets"
@@ -80,7 +80,7 @@ fn both_stages_overfit_one_frame_and_stage_two_leaves_stage_one_alone() {
 
     // Stage 2: winding number + warp, stage 1 frozen.
     model.set_stage(Stage::Volume);
-    let batch = pair_batch(&ds, 1, model.pair_sizes(), 5, true).unwrap();
+    let batch = pair_batch(&ds, 1, model.pair_sizes(), 5, Augment::RELEASED).unwrap();
     assert_eq!(batch.volume_queries.len(), cfg.volume_queries.count);
     let logits = |m: &GarmentNets| {
         m.canonical(&batch.pos2, &batch.rgb2, 1, false)
@@ -131,7 +131,7 @@ fn winding_targets_come_from_the_stored_volume() {
     cfg.volume_queries.near_surface_fraction = 0.5;
     let (mut model, _) = model(&cfg);
     model.set_stage(Stage::Volume);
-    let batch = pair_batch(&ds, 1, model.pair_sizes(), 3, false).unwrap();
+    let batch = pair_batch(&ds, 1, model.pair_sizes(), 3, Augment::NONE).unwrap();
     // The fixture stores a 128³ placeholder field (a block of ones, mean 1/64), not the sheet's winding number.
     let stored = WindingVolume::read(&fixture_root().join("instances/00001"))
         .unwrap()
@@ -144,7 +144,7 @@ fn winding_targets_come_from_the_stored_volume() {
         assert_eq!(*w, stored.sample(*q));
     }
     // Same seed, same targets.
-    let again = pair_batch(&ds, 1, model.pair_sizes(), 3, false).unwrap();
+    let again = pair_batch(&ds, 1, model.pair_sizes(), 3, Augment::NONE).unwrap();
     assert_eq!(batch.volume_queries, again.volume_queries);
 }
 
@@ -153,7 +153,7 @@ fn bad_input_gets_typed_errors() {
     let ds = fixture();
     let cfg = test_config();
     let (mut model, _) = model(&cfg);
-    let mut batch = pair_batch(&ds, 1, model.pair_sizes(), 5, true).unwrap();
+    let mut batch = pair_batch(&ds, 1, model.pair_sizes(), 5, Augment::RELEASED).unwrap();
     batch.pos2[3][1] = f32::NAN;
     let e = model.loss(&batch).unwrap_err().to_string();
     assert!(e.contains("not finite"), "{e}");
@@ -236,7 +236,7 @@ fn canonical_yaw_makes_the_estimate_independent_of_the_garments_yaw() {
     let cfg = test_config();
     assert!(cfg.canonical_yaw);
     let (net, _) = model(&cfg);
-    let batch = pair_batch(&ds, 1, net.pair_sizes(), 5, false).unwrap();
+    let batch = pair_batch(&ds, 1, net.pair_sizes(), 5, Augment::NONE).unwrap();
     let queries = &batch.gt_mesh_nocs;
     let logits = |m: &GarmentNets, pos: &[[f32; 3]]| -> Vec<f32> {
         m.canonical(pos, &batch.rgb2, 1, false)

@@ -233,3 +233,211 @@ fn canonical_yaw_makes_the_loss_independent_of_the_garments_yaw() {
         );
     }
 }
+
+/// Sets every variable whose name starts with `prefix` to zero; returns how many there were.
+fn zero_vars(vm: &VarMap, prefix: &str) -> usize {
+    let data = vm.data().lock().unwrap();
+    let mut count = 0;
+    for (name, v) in data.iter() {
+        if name.starts_with(prefix) {
+            v.set(&v.as_tensor().zeros_like().unwrap()).unwrap();
+            count += 1;
+        }
+    }
+    count
+}
+
+#[test]
+fn logit_prior_peaks_at_the_bin_of_the_previous_nocs() {
+    use gaptdar::models::garmenttracking::{nocs_bin, nocs_log_prior};
+    let bins = 64;
+    let nocs: Vec<[f32; 3]> = (0..200)
+        .map(|i| {
+            // Inside [0, 1): at exactly 1 the top two bins' centres tie (bin 63 holds only p ≥ 1).
+            let t = i as f32 / 199.0 * 0.995;
+            [t, (t * 7.3).fract(), (0.999 - t * 0.5).max(0.0)]
+        })
+        .collect();
+    let prior = nocs_log_prior(&nocs, bins, 0.05, 2, &Device::Cpu).unwrap();
+    assert_eq!(prior.dims(), &[2, 100, bins, 3]);
+    let v = prior
+        .reshape((nocs.len(), bins * 3))
+        .unwrap()
+        .to_vec2::<f32>()
+        .unwrap();
+    for (i, p) in nocs.iter().enumerate() {
+        for a in 0..3 {
+            let col: Vec<f32> = (0..bins).map(|j| v[i][j * 3 + a]).collect();
+            let best = (0..bins)
+                .max_by(|&x, &y| col[x].total_cmp(&col[y]).then(y.cmp(&x)))
+                .unwrap();
+            assert_eq!(best, nocs_bin(p[a], bins), "point {i} axis {a}: {}", p[a]);
+            // The naive formula at an arbitrary bin.
+            let c = (17.0 + 0.5) / 63.0;
+            let want = -(c - p[a] as f64).powi(2) / (2.0 * 0.05 * 0.05);
+            assert!(
+                (col[17] as f64 - want).abs() < 1e-4,
+                "{} vs {want}",
+                col[17]
+            );
+        }
+    }
+}
+
+#[test]
+fn with_a_zero_head_the_logit_prior_carries_the_nearest_previous_nocs() {
+    use gaptdar::models::garmenttracking::{decode_bins, nocs_bin, to_rows};
+    let ds = fixture();
+    let cfg = test_config();
+    assert!(cfg.fusion.nocs_logit_prior > 0.0);
+    let vm = VarMap::new();
+    let m =
+        GarmentTracking::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    assert!(zero_vars(&vm, "predictor.nocs_layer.") > 0);
+    let b = pair_batch(&ds, 1, &cfg);
+    let got = to_rows(&decode_bins(&m.forward(&b, false).unwrap().logits).unwrap()).unwrap();
+    let carried = gaptdar::geom::knn::propagate(&b.pos1, &b.nocs1, &b.pos2).unwrap();
+    for (g, c) in got.iter().zip(&carried) {
+        for a in 0..3 {
+            let want = nocs_bin(c[a], 64) as f32 / 63.0;
+            assert!((g[a] - want).abs() < 1e-6, "{g:?} vs {c:?}");
+        }
+    }
+    // Without the prior the same zero head predicts bin 0 everywhere (argmax of equal logits).
+    let mut plain = cfg.clone();
+    plain.fusion.nocs_logit_prior = 0.0;
+    let vm0 = VarMap::new();
+    let m0 = GarmentTracking::new(
+        &plain,
+        VarBuilder::from_varmap(&vm0, DType::F32, &Device::Cpu),
+    )
+    .unwrap();
+    zero_vars(&vm0, "predictor.nocs_layer.");
+    let flat = to_rows(&decode_bins(&m0.forward(&b, false).unwrap().logits).unwrap()).unwrap();
+    assert!(flat.iter().all(|p| *p == [0.0; 3]));
+}
+
+/// The kernel base, naively: the k NOCS-nearest points by brute force, Gaussian weights, and the nearest gap.
+fn naive_base(
+    nocs: &[[f32; 3]],
+    pos: &[[f32; 3]],
+    q: [f32; 3],
+    k: usize,
+    sigma: f64,
+) -> ([f64; 3], f64) {
+    let d = |a: [f32; 3]| {
+        (0..3)
+            .map(|i| (a[i] as f64 - q[i] as f64).powi(2))
+            .sum::<f64>()
+            .sqrt()
+    };
+    let mut order: Vec<usize> = (0..nocs.len()).collect();
+    order.sort_by(|&a, &b| d(nocs[a]).total_cmp(&d(nocs[b])).then(a.cmp(&b)));
+    let d0 = d(nocs[order[0]]);
+    let (mut acc, mut wsum) = ([0f64; 3], 0.0);
+    for &j in &order[..k] {
+        let w = (-(d(nocs[j]).powi(2) - d0 * d0) / (2.0 * sigma * sigma)).exp();
+        (0..3).for_each(|a| acc[a] += w * pos[j][a] as f64);
+        wsum += w;
+    }
+    (acc.map(|v| v / wsum), d0)
+}
+
+#[test]
+fn warp_base_matches_a_naive_kernel_average() {
+    use gaptdar::models::garmenttracking::nocs_kernel_base;
+    let ds = fixture();
+    let cfg = test_config();
+    let b = pair_batch(&ds, 1, &cfg);
+    // Two batch elements: the pair and the pair with its points reversed.
+    let mut nocs = b.gt_nocs2.clone();
+    nocs.extend(b.gt_nocs2.iter().rev());
+    let mut pos = b.pos2.clone();
+    pos.extend(b.pos2.iter().rev());
+    let queries: Vec<[f32; 3]> = b
+        .gt_mesh_nocs
+        .iter()
+        .chain(&b.gt_mesh_nocs)
+        .copied()
+        .collect();
+    for (k, sigma) in [(1usize, 0.02f32), (8, 0.02), (8, 1e3)] {
+        let (base, gap) = nocs_kernel_base(&nocs, &pos, &queries, 2, k, sigma).unwrap();
+        let m = queries.len() / 2;
+        for (i, q) in queries.iter().enumerate() {
+            let e = i / m;
+            let n = nocs.len() / 2;
+            let (want, d0) = naive_base(
+                &nocs[e * n..(e + 1) * n],
+                &pos[e * n..(e + 1) * n],
+                *q,
+                k,
+                sigma as f64,
+            );
+            assert!((gap[i] as f64 - d0).abs() < 1e-6, "gap {} vs {d0}", gap[i]);
+            for a in 0..3 {
+                assert!(
+                    (base[i][a] as f64 - want[a]).abs() < 1e-5,
+                    "k {k} σ {sigma} query {i}: {:?} vs {want:?}",
+                    base[i]
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn with_a_zero_decoder_the_warp_field_places_queries_at_the_base() {
+    use gaptdar::models::garmenttracking::nocs_kernel_base;
+    let ds = fixture();
+    let cfg = test_config();
+    assert!(cfg.warp_base_knn > 0);
+    let vm = VarMap::new();
+    let m =
+        GarmentTracking::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    assert!(zero_vars(&vm, "warp.decoder.") > 0);
+    let b = pair_batch(&ds, 1, &cfg);
+    let out = m.forward(&b, false).unwrap();
+    let warped = m
+        .warp(&out.features, &b.gt_nocs2, &b.pos2, &b.gt_mesh_nocs, false)
+        .unwrap();
+    let got = gaptdar::models::garmenttracking::to_rows(&warped).unwrap();
+    let (want, _) = nocs_kernel_base(
+        &b.gt_nocs2,
+        &b.pos2,
+        &b.gt_mesh_nocs,
+        1,
+        cfg.warp_base_knn,
+        cfg.warp_base_sigma,
+    )
+    .unwrap();
+    for (g, w) in got.iter().zip(&want) {
+        for a in 0..3 {
+            assert!((g[a] - w[a]).abs() < 1e-5, "{g:?} vs {w:?}");
+        }
+    }
+}
+
+#[test]
+fn new_options_default_off_in_old_configs_and_are_checked() {
+    let mut v = serde_json::to_value(Config::tiny()).unwrap();
+    for k in ["nocs_logit_prior", "warp_base_knn", "warp_base_sigma"] {
+        assert!(v.as_object_mut().unwrap().remove(k).is_some(), "{k}");
+    }
+    let old: Config = serde_json::from_value(v).unwrap();
+    assert_eq!(old.fusion.nocs_logit_prior, 0.0);
+    assert_eq!(old.warp_base_knn, 0);
+    assert_eq!(Config::paper().warp_base_knn, 0);
+    assert_eq!(Config::paper().fusion.nocs_logit_prior, 0.0);
+    let build = |c: &Config| {
+        let vm = VarMap::new();
+        GarmentTracking::new(c, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).map(|_| ())
+    };
+    let mut bad = test_config();
+    bad.fusion.nocs_logit_prior = -0.1;
+    assert!(
+        matches!(build(&bad), Err(gaptdar::Error::Config(m)) if m.contains("nocs_logit_prior"))
+    );
+    let mut bad = test_config();
+    bad.warp_base_sigma = 0.0;
+    assert!(matches!(build(&bad), Err(gaptdar::Error::Config(m)) if m.contains("warp_base_sigma")));
+}

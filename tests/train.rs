@@ -26,14 +26,14 @@ const SIZES: PairSizes = PairSizes {
 #[test]
 fn pair_batches_are_exact_correspondences_and_augment_consistently() {
     let ds = fixture();
-    let plain = pair_batch(&ds, 1, SIZES, 5, false).unwrap();
+    let plain = pair_batch(&ds, 1, SIZES, 5, Augment::NONE).unwrap();
     assert_eq!(plain.pos1.len(), 128);
     assert_eq!(plain.gt_mesh_points.len(), 100);
     assert_eq!(
         plain.mesh_nocs, plain.gt_mesh_nocs,
         "no perturbation without augmentation"
     );
-    let aug = pair_batch(&ds, 1, SIZES, 5, true).unwrap();
+    let aug = pair_batch(&ds, 1, SIZES, 5, Augment::RELEASED).unwrap();
     // The same points and targets, rotated about Y by one angle: heights and radii are kept.
     for (a, b) in plain
         .pos2
@@ -63,6 +63,39 @@ fn pair_batches_are_exact_correspondences_and_augment_consistently() {
 }
 
 #[test]
+fn nocs_noise_scales_the_perturbation_and_zero_keeps_the_rotation_only() {
+    let ds = fixture();
+    let plain = pair_batch(&ds, 1, SIZES, 5, Augment::NONE).unwrap();
+    let with = |k: f32| {
+        let a = Augment {
+            rotate: true,
+            nocs_noise: k,
+        };
+        pair_batch(&ds, 1, SIZES, 5, a).unwrap()
+    };
+    let released = pair_batch(&ds, 1, SIZES, 5, Augment::RELEASED).unwrap();
+    assert_eq!(with(1.0).nocs1, released.nocs1);
+    // Clean NOCS, the same turn as the released augmentation.
+    let clean = with(0.0);
+    assert_eq!(clean.nocs1, plain.nocs1);
+    assert_eq!(clean.mesh_nocs, plain.mesh_nocs);
+    assert_eq!(clean.pos2, released.pos2);
+    // A quarter of the ranges: the largest change of a previous NOCS is smaller, and nonzero.
+    let shift = |b: &gaptdar::train::PairBatch| {
+        b.nocs1
+            .iter()
+            .zip(&plain.nocs1)
+            .flat_map(|(a, p)| (0..3).map(move |i| (a[i] - p[i]).abs()))
+            .fold(0f32, f32::max)
+    };
+    let (quarter, full) = (shift(&with(0.25)), shift(&released));
+    assert!(quarter > 0.0 && quarter < full, "{quarter} vs {full}");
+    assert!(quarter <= 0.25 * 0.2 * 0.5 + 0.025 + 1e-6, "{quarter}");
+    assert_eq!(Augment::NONE.to_string(), "none");
+    assert_eq!(with(0.0).nocs1.len(), 128);
+}
+
+#[test]
 fn schedule_warms_up_then_decays_to_a_tenth() {
     assert!((learning_rate(0, 100, 1e-3, 10) - 1e-4).abs() < 1e-12);
     assert!((learning_rate(9, 100, 1e-3, 10) - 1e-3).abs() < 1e-12);
@@ -88,7 +121,7 @@ fn trains_and_reports() {
         warmup_steps: 3,
         val_every: 10,
         val_pairs: 2,
-        augment: false,
+        augment: Augment::NONE,
         ..TrainOptions::default()
     };
     let mut losses = Vec::new();

@@ -55,6 +55,34 @@ impl NearestNeighbors {
         (i, dist(self.points[i], q))
     }
 
+    /// The `k` nearest points to `q` (fewer when the set is smaller), nearest first, as (index, Euclidean distance
+    /// in f64); ties are broken by index so the order does not depend on the tree.
+    ///
+    /// ```
+    /// use gaptdar::geom::knn::NearestNeighbors;
+    /// let nn = NearestNeighbors::new(&[[0.0; 3], [1.0, 0.0, 0.0], [3.0, 0.0, 0.0]]).unwrap();
+    /// let near: Vec<usize> = nn.nearest_k([0.9, 0.0, 0.0], 2).iter().map(|r| r.0).collect();
+    /// assert_eq!(near, vec![1, 0]);
+    /// ```
+    pub fn nearest_k(&self, q: [f32; 3], k: usize) -> Vec<(usize, f64)> {
+        let Some(k) = std::num::NonZeroUsize::new(k.min(self.points.len())) else {
+            return Vec::new();
+        };
+        let mut out: Vec<(usize, f64)> = self
+            .tree
+            .query(&q)
+            .nearest_n::<SquaredEuclidean<f32>>(k)
+            .execute()
+            .into_iter()
+            .map(|r| {
+                let i = r.item as usize;
+                (i, dist(self.points[i], q))
+            })
+            .collect();
+        out.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+        out
+    }
+
     /// The indexed points.
     pub fn points(&self) -> &[[f32; 3]] {
         &self.points

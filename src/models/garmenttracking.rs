@@ -37,6 +37,10 @@ fn unit_temperature() -> f64 {
     1.0
 }
 
+fn default_warp_base_sigma() -> f32 {
+    0.02
+}
+
 /// The model name stored in `config.json`.
 pub const MODEL_NAME: &str = "garmenttracking";
 
@@ -62,6 +66,12 @@ pub struct FusionConfig {
     /// point's nearest frame-k point, `[xyz, nocs_k(nn)]` (docs/models.md, "Decisions").
     #[serde(default)]
     pub search_nocs_prior: bool,
+    /// Not in the released code: the stage-1 logits are a residual on a Gaussian log-prior over the bins centred
+    /// on that same nearest-previous NOCS, `−(centre − nocs_k(nn))² / 2σ²`, with σ this value in NOCS units; 0 =
+    /// off (docs/models.md, "Decisions"). The network then starts from nearest-neighbour propagation and learns
+    /// the correction instead of learning to copy the previous NOCS through 64 bins.
+    #[serde(default)]
+    pub nocs_logit_prior: f64,
     /// Fused per-point feature width.
     pub feature_dim: usize,
     /// NOCS bins per axis.
@@ -87,6 +97,7 @@ impl FusionConfig {
             dropout: 0.1,
             attention_temperature: 1.0,
             search_nocs_prior: false,
+            nocs_logit_prior: 0.0,
             feature_dim: 128,
             nocs_bins: 64,
             refiner_point: [256, 256, 1024],
@@ -112,6 +123,7 @@ impl FusionConfig {
             dropout: 0.0,
             attention_temperature: 1.0,
             search_nocs_prior: true,
+            nocs_logit_prior: 0.0,
             feature_dim: 64,
             nocs_bins: 64,
             refiner_point: [64, 64, 128],
@@ -172,6 +184,12 @@ impl FusionConfig {
                 self.attention_temperature
             ));
         }
+        if !(self.nocs_logit_prior >= 0.0 && self.nocs_logit_prior.is_finite()) {
+            return bad(format!(
+                "nocs_logit_prior {} must be finite and ≥ 0",
+                self.nocs_logit_prior
+            ));
+        }
         if self.nocs_bins < 2 || self.num_points == 0 || self.num_mesh_queries == 0 {
             return bad("bins, points and queries must be positive".into());
         }
@@ -205,6 +223,15 @@ pub struct Config {
     /// Off in `paper()`, on in `tiny()`.
     #[serde(default)]
     pub canonical_yaw: bool,
+    /// Not in the released code: the warp decoder predicts an offset from a base position, the Gaussian-weighted
+    /// mean (σ = [`Config::warp_base_sigma`], NOCS units) of the observed positions of the `warp_base_knn` points
+    /// whose NOCS are nearest the query, and sees that base and the NOCS distance to the nearest point; 0 = off
+    /// (absolute positions, as released). Visible parts then start where nearest-neighbour placement puts them
+    /// and the field learns what is hidden (docs/models.md, "Decisions"). Off in `paper()`, 8 in `tiny()`.
+    #[serde(default)]
+    pub warp_base_knn: usize,
+    #[serde(default = "default_warp_base_sigma")]
+    pub warp_base_sigma: f32,
     /// Loss weights: CE, refined CE, mesh NOCS MSE, warp MSE.
     pub loss_weights: [f64; 4],
 }
@@ -221,6 +248,8 @@ impl Config {
             warp_hidden: [256, 256],
             warp_centered: false,
             canonical_yaw: false,
+            warp_base_knn: 0,
+            warp_base_sigma: default_warp_base_sigma(),
             loss_weights: [1.0, 1.0, 10.0, 10.0],
         }
     }
@@ -230,7 +259,10 @@ impl Config {
     pub fn tiny() -> Self {
         Config {
             model: MODEL_NAME.into(),
-            fusion: FusionConfig::tiny(),
+            fusion: FusionConfig {
+                nocs_logit_prior: 0.05,
+                ..FusionConfig::tiny()
+            },
             volume_size: 16,
             volume_hidden: 64,
             unet: UNet3DConfig {
@@ -243,6 +275,8 @@ impl Config {
             warp_hidden: [64, 64],
             warp_centered: true,
             canonical_yaw: true,
+            warp_base_knn: 8,
+            warp_base_sigma: default_warp_base_sigma(),
             loss_weights: [1.0, 1.0, 10.0, 10.0],
         }
     }
@@ -255,6 +289,14 @@ impl Config {
             )));
         }
         self.fusion.check(MODEL_NAME)?;
+        if self.warp_base_knn > 0
+            && !(self.warp_base_sigma > 0.0 && self.warp_base_sigma.is_finite())
+        {
+            return Err(Error::Config(format!(
+                "garmenttracking config: warp_base_sigma {} must be finite and > 0",
+                self.warp_base_sigma
+            )));
+        }
         if self.volume_size < 2 {
             return Err(Error::Config(
                 "garmenttracking config: volume size must be at least 2".into(),
@@ -424,17 +466,24 @@ impl NocsPredictor {
         // Template position = [xyz, previous NOCS] (B, N, 6); search position = xyz (B, N, 3), or with the
         // nearest-point prior [xyz, previous NOCS of the nearest frame-k point] (B, N, 6).
         let p1 = Tensor::cat(&[rows(&x.pos1, b, dev)?, rows(&x.nocs1, b, dev)?], 2)?;
-        let p2 = if cfg.search_nocs_prior {
-            let prior = nearest_previous_nocs(x, b)?;
-            Tensor::cat(&[rows(&x.pos2, b, dev)?, rows(&prior, b, dev)?], 2)?
+        let prior = if cfg.search_nocs_prior || cfg.nocs_logit_prior > 0.0 {
+            Some(nearest_previous_nocs(x, b)?)
         } else {
-            rows(&x.pos2, b, dev)?
+            None
+        };
+        let p2 = match (&prior, cfg.search_nocs_prior) {
+            (Some(prior), true) => Tensor::cat(&[rows(&x.pos2, b, dev)?, rows(prior, b, dev)?], 2)?,
+            _ => rows(&x.pos2, b, dev)?,
         };
         let fused = self.transformer.forward_t(&f1, &p1, &f2, &p2, train)?;
         let features = self.fea_layer.forward_t(&fused, train)?;
         let logits = self.nocs_layer.forward_t(&features, train)?;
         // (B, N, bins·3) -> (B, N, bins, 3): the flat index is bin·3 + axis.
-        let logits = logits.reshape((b, cfg.num_points, cfg.nocs_bins, 3))?;
+        let mut logits = logits.reshape((b, cfg.num_points, cfg.nocs_bins, 3))?;
+        if let (Some(prior), true) = (&prior, cfg.nocs_logit_prior > 0.0) {
+            logits =
+                (logits + nocs_log_prior(prior, cfg.nocs_bins, cfg.nocs_logit_prior, b, dev)?)?;
+        }
         Ok((logits, features))
     }
 }
@@ -452,6 +501,31 @@ fn nearest_previous_nocs(x: &Batch, b: usize) -> Result<Vec<[f32; 3]>> {
         )?);
     }
     Ok(out)
+}
+
+/// The Gaussian log-prior (B, N, bins, 3) over the bins, centred on `nocs` (B·N rows), σ in NOCS units: bin `j`
+/// covers `[j, j+1)/(bins−1)` (the `trunc` encoding), so its centre is `(j + ½)/(bins−1)` and the prior's argmax is
+/// the bin that `nocs` falls in.
+pub fn nocs_log_prior(
+    nocs: &[[f32; 3]],
+    bins: usize,
+    sigma: f64,
+    b: usize,
+    dev: &Device,
+) -> Result<Tensor> {
+    let n = nocs.len() / b.max(1);
+    let scale = 1.0 / (2.0 * sigma * sigma);
+    let mut data = Vec::with_capacity(nocs.len() * bins * 3);
+    for p in nocs {
+        for j in 0..bins {
+            let centre = (j as f64 + 0.5) / (bins - 1) as f64;
+            data.extend(
+                p.iter()
+                    .map(|&x| (-(centre - x as f64).powi(2) * scale) as f32),
+            );
+        }
+    }
+    Ok(Tensor::from_vec(data, (b, n, bins, 3), dev)?)
 }
 
 // ---------------------------------------------------------------------------------------------------------------
@@ -589,9 +663,10 @@ impl WarpField {
                 vb.pp("point_mlp"),
             )?,
             unet: UNet3D::new(&cfg.unet, vb.pp("unet"))?,
+            // With a base (tiny): the sampled feature, the base (3) and the NOCS gap to the nearest point (1).
             decoder: SharedMlp::new(
                 &[
-                    cfg.unet.out_channels,
+                    cfg.unet.out_channels + if cfg.warp_base_knn > 0 { 4 } else { 0 },
                     cfg.warp_hidden[0],
                     cfg.warp_hidden[1],
                     3,
@@ -672,9 +747,61 @@ impl WarpField {
             (b, 1, 3),
             dev,
         )?;
-        let out = self.decoder.forward_t(&sampled, train)?;
+        let out = if cfg.warp_base_knn > 0 {
+            let (base, gap) = nocs_kernel_base(
+                point_nocs,
+                &centred,
+                queries,
+                b,
+                cfg.warp_base_knn,
+                cfg.warp_base_sigma,
+            )?;
+            let base = rows(&base, b, dev)?;
+            // (B·M) gaps -> (B, M, 1).
+            let gap = Tensor::from_vec(gap, (b, m, 1), dev)?;
+            let input = Tensor::cat(&[sampled, base.clone(), gap], 2)?;
+            (self.decoder.forward_t(&input, train)? + base)?
+        } else {
+            self.decoder.forward_t(&sampled, train)?
+        };
         Ok((out + shift.broadcast_as((b, m, 3))?.contiguous()?)?)
     }
+}
+
+/// For each query NOCS, the Gaussian-weighted mean (σ in NOCS units) of the `positions` of the `k` points whose
+/// `point_nocs` are nearest to it, and the NOCS distance to the nearest one (per batch element; B·N point rows, B·M
+/// query rows). With `k = 1` this is nearest-neighbour placement ([`crate::track::NearestNeighborTracker`]).
+pub fn nocs_kernel_base(
+    point_nocs: &[[f32; 3]],
+    positions: &[[f32; 3]],
+    queries: &[[f32; 3]],
+    b: usize,
+    k: usize,
+    sigma: f32,
+) -> Result<(Vec<[f32; 3]>, Vec<f32>)> {
+    let b = b.max(1);
+    let (n, m) = (point_nocs.len() / b, queries.len() / b);
+    let inv = 1.0 / (2.0 * sigma as f64 * sigma as f64);
+    let mut base = Vec::with_capacity(queries.len());
+    let mut gap = Vec::with_capacity(queries.len());
+    for i in 0..b {
+        let nn = crate::geom::knn::NearestNeighbors::new(&point_nocs[i * n..(i + 1) * n])?;
+        let pos = &positions[i * n..(i + 1) * n];
+        for q in &queries[i * m..(i + 1) * m] {
+            let near = nn.nearest_k(*q, k);
+            let d0 = near[0].1;
+            let (mut acc, mut wsum) = ([0f64; 3], 0f64);
+            for &(j, d) in &near {
+                // Relative to the nearest, so the weights never all underflow.
+                let w = (-(d * d - d0 * d0) * inv).exp();
+                (0..3).for_each(|a| acc[a] += w * pos[j][a] as f64);
+                wsum += w;
+            }
+            base.push(acc.map(|v| (v / wsum) as f32));
+            gap.push(d0 as f32);
+        }
+    }
+    Ok((base, gap))
 }
 
 // ---------------------------------------------------------------------------------------------------------------

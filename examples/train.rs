@@ -180,6 +180,12 @@ fn main() -> Result<()> {
 }
 
 fn run<M: Zoo>(args: Args) -> Result<()> {
+    if !(args.nocs_noise >= 0.0 && args.nocs_noise.is_finite()) {
+        bail!(
+            "--nocs-noise must be a finite scale ≥ 0, got {}",
+            args.nocs_noise
+        );
+    }
     let (mut cfg, preset) = match &args.config {
         Some(p) => {
             let text =
@@ -372,7 +378,10 @@ fn run<M: Zoo>(args: Args) -> Result<()> {
         report: &report,
         stages: if stages.len() > 1 { reports.clone() } else { Vec::new() },
         parameters,
-        hardware: format!("CPU, {} threads", rayon::current_num_threads()),
+        hardware: match rayon::current_num_threads() {
+            1 => "CPU, 1 thread".to_string(),
+            n => format!("CPU, {n} threads"),
+        },
         metrics: summary.as_ref(),
         metrics_protocol: format!(
             "Tracked {videos_used} {split_used}-split video(s) from GT first-frame NOCS (noise 0), GarmentTracking's protocol (nearest GT NOCS sample), {} points, {} queries.",

@@ -148,15 +148,6 @@ impl Augment {
         nocs_noise: 1.0,
     };
 
-    /// `RELEASED` when true, else `NONE`.
-    pub fn from_flag(on: bool) -> Augment {
-        if on {
-            Augment::RELEASED
-        } else {
-            Augment::NONE
-        }
-    }
-
     fn is_none(&self) -> bool {
         !self.rotate && self.nocs_noise == 0.0
     }
@@ -224,12 +215,10 @@ pub fn pair_batch(
             gt_mesh_points = rotate_y(&gt_mesh_points, angle);
             y_rotation = angle;
         }
-        let k = augment.nocs_noise;
+        // Training perturbs scale and offset only (no per-point σ), as the released dataset code.
         let noise = NocsNoise {
-            pc_scale: (1.0 - 0.2 * k, 1.0 + 0.2 * k),
-            pc_offset_max: 0.1 * k,
             pc_sigma: 0.0,
-            mesh_scale: (1.0 - 0.2 * k, 1.0 + 0.2 * k),
+            ..NocsNoise::scaled(augment.nocs_noise)
         };
         nocs1 = noise.apply_points(&nocs1, seed.wrapping_add(13));
         mesh_nocs = noise.apply_mesh(&mesh_nocs, seed.wrapping_add(17));

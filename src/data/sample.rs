@@ -176,17 +176,22 @@ impl NocsNoise {
     /// Noise level 0 (none) to 3, as Table 3: 1x = scale [0.8,1.2], offset [0,0.1], σ 0.05; 2x and 3x widen
     /// each linearly.
     pub fn level(level: u32) -> Result<NocsNoise> {
-        let k = match level {
-            0..=3 => level as f32,
-            _ => return Err(Error::invalid(format!("noise level {level} (0 to 3)"))),
-        };
+        match level {
+            0..=3 => Ok(NocsNoise::scaled(level as f32)),
+            _ => Err(Error::invalid(format!("noise level {level} (0 to 3)"))),
+        }
+    }
+
+    /// The 1x ranges times `k ≥ 0` (any real scale; [`NocsNoise::level`] is the integer levels): scale
+    /// `[1 − 0.2k, 1 + 0.2k]`, offset `[0, 0.1k]`, σ `0.05k`.
+    pub fn scaled(k: f32) -> NocsNoise {
         let s = 0.2 * k;
-        Ok(NocsNoise {
+        NocsNoise {
             pc_scale: (1.0 - s, 1.0 + s),
             pc_offset_max: 0.1 * k,
             pc_sigma: 0.05 * k,
             mesh_scale: (1.0 - s, 1.0 + s),
-        })
+        }
     }
 
     fn uniform3(r: &mut ChaCha8Rng, (a, b): (f32, f32)) -> [f32; 3] {

@@ -515,10 +515,12 @@ pub fn nocs_log_prior(
 ) -> Result<Tensor> {
     let n = nocs.len() / b.max(1);
     let scale = 1.0 / (2.0 * sigma * sigma);
+    let centres: Vec<f64> = (0..bins)
+        .map(|j| (j as f64 + 0.5) / (bins - 1) as f64)
+        .collect();
     let mut data = Vec::with_capacity(nocs.len() * bins * 3);
     for p in nocs {
-        for j in 0..bins {
-            let centre = (j as f64 + 0.5) / (bins - 1) as f64;
+        for &centre in &centres {
             data.extend(
                 p.iter()
                     .map(|&x| (-(centre - x as f64).powi(2) * scale) as f32),

@@ -73,6 +73,10 @@ struct Args {
     /// 0 = none, the Y rotation kept).
     #[arg(long, default_value_t = 1.0)]
     nocs_noise: f32,
+    /// Also train on pairs up to this many frames apart (the same motion at a lower frame rate); 1 = consecutive
+    /// pairs only, as released.
+    #[arg(long, default_value_t = 1)]
+    max_stride: usize,
     /// Override the preset's attention softmax temperature.
     #[arg(long)]
     attention_temperature: Option<f64>,
@@ -180,6 +184,9 @@ fn main() -> Result<()> {
 }
 
 fn run<M: Zoo>(args: Args) -> Result<()> {
+    if args.max_stride == 0 {
+        bail!("--max-stride must be at least 1");
+    }
     if !(args.nocs_noise >= 0.0 && args.nocs_noise.is_finite()) {
         bail!(
             "--nocs-noise must be a finite scale ≥ 0, got {}",
@@ -267,6 +274,7 @@ fn run<M: Zoo>(args: Args) -> Result<()> {
                     args.nocs_noise
                 },
             },
+            max_stride: args.max_stride,
             seed: args.seed,
         };
         model.set_stage(i);

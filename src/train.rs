@@ -174,7 +174,19 @@ pub fn pair_batch(
     seed: u64,
     augment: Augment,
 ) -> Result<PairBatch> {
-    let (f1, f2) = (ds.read_frame(k)?, ds.read_frame(k + 1)?);
+    pair_batch_between(ds, k, k + 1, sizes, seed, augment)
+}
+
+/// The pair `(k, k2)` of `ds` (frame k2 plays frame k+1) as a batch of one, with `augment` applied.
+pub fn pair_batch_between(
+    ds: &Dataset,
+    k: usize,
+    k2: usize,
+    sizes: PairSizes,
+    seed: u64,
+    augment: Augment,
+) -> Result<PairBatch> {
+    let (f1, f2) = (ds.read_frame(k)?, ds.read_frame(k2)?);
     let s1 = sample_frame(
         &f1,
         sizes.num_presample,
@@ -273,6 +285,9 @@ pub struct TrainOptions {
     /// Pairs per validation.
     pub val_pairs: usize,
     pub augment: Augment,
+    /// Train on pairs up to this many samples apart ([`Dataset::frame_pairs_strided`]); 1 = consecutive pairs, as
+    /// released. Validation always uses consecutive pairs.
+    pub max_stride: usize,
     pub seed: u64,
 }
 
@@ -288,6 +303,7 @@ impl Default for TrainOptions {
             val_every: 200,
             val_pairs: 16,
             augment: Augment::RELEASED,
+            max_stride: 1,
             seed: 0,
         }
     }
@@ -342,11 +358,15 @@ pub fn train(
     let mut val_pairs = Vec::new();
     for (r, ds) in roots.iter().enumerate() {
         train_pairs.extend(
-            ds.frame_pairs(Split::Train)?
+            ds.frame_pairs_strided(Split::Train, opts.max_stride.max(1))?
                 .into_iter()
-                .map(|(k, _)| (r, k)),
+                .map(|(k, k2)| (r, k, k2)),
         );
-        val_pairs.extend(ds.frame_pairs(Split::Val)?.into_iter().map(|(k, _)| (r, k)));
+        val_pairs.extend(
+            ds.frame_pairs(Split::Val)?
+                .into_iter()
+                .map(|(k, k2)| (r, k, k2)),
+        );
     }
     let val_from_split = !val_pairs.is_empty();
     if !val_from_split {
@@ -383,10 +403,11 @@ pub fn train(
     let validate = || -> Result<f32> {
         let mut sum = 0.0;
         let n = val_pairs.len().min(opts.val_pairs.max(1));
-        for (i, &(r, k)) in val_pairs.iter().take(n).enumerate() {
-            let b = pair_batch(
+        for (i, &(r, k, k2)) in val_pairs.iter().take(n).enumerate() {
+            let b = pair_batch_between(
                 &roots[r],
                 k,
+                k2,
                 sizes,
                 opts.seed.wrapping_add(i as u64),
                 // The released augmentation whatever the run's, so validation losses compare across runs.
@@ -405,8 +426,15 @@ pub fn train(
         }
         let mut batch = PairBatch::default();
         for _ in 0..opts.batch_size.max(1) {
-            let (r, k) = train_pairs[rng.random_range(0..train_pairs.len())];
-            batch.extend(pair_batch(&roots[r], k, sizes, rng.random(), opts.augment)?);
+            let (r, k, k2) = train_pairs[rng.random_range(0..train_pairs.len())];
+            batch.extend(pair_batch_between(
+                &roots[r],
+                k,
+                k2,
+                sizes,
+                rng.random(),
+                opts.augment,
+            )?);
         }
         let lr = learning_rate(step, opts.steps, opts.lr, opts.warmup_steps);
         opt.set_learning_rate(lr);
@@ -495,8 +523,13 @@ pub fn model_card(c: &CardInfo) -> String {
     }
     let r = c.report;
     s += &format!(
-        "\n{} training pairs, {} validation pairs ({}).\n\n",
+        "\n{} training pairs{}, {} validation pairs ({}).\n\n",
         r.train_pairs,
+        if r.options.max_stride > 1 {
+            format!(" (frame strides 1–{})", r.options.max_stride)
+        } else {
+            String::new()
+        },
         r.val_pairs,
         if r.val_from_split {
             "the val split"

@@ -79,8 +79,21 @@ fn check_summary(
 
 #[test]
 fn garmenttracking_shirt_meets_its_thresholds() {
-    // Measured: D_nocs 27.84 cm, D_corr 11.71 cm, D_chamf 1.98 cm over 11 frames (run C6a).
-    check("garmenttracking-shirt", 34.80, 14.64, 2.48);
+    // Measured: D_nocs 17.32 cm, D_corr 6.91 cm, D_chamf 1.46 cm over 11 frames (run R4; nearest-neighbour
+    // propagation: 22.35 / 8.33 / 1.59, so the D_nocs and D_corr thresholds also sit below the baseline).
+    check("garmenttracking-shirt", 21.65, 8.64, 1.83);
+}
+
+#[test]
+fn garmenttracking_shirt_is_the_tiny_preset() {
+    // The bundled weights were trained with `Config::tiny()`: changing the preset means retraining (docs/models.md).
+    let text = std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("checkpoints/garmenttracking-shirt/config.json"),
+    )
+    .unwrap();
+    let bundled: gaptdar::models::garmenttracking::Config = serde_json::from_str(&text).unwrap();
+    assert_eq!(bundled, gaptdar::models::garmenttracking::Config::tiny());
 }
 
 #[test]

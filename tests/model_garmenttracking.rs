@@ -258,20 +258,31 @@ fn logit_prior_peaks_at_the_bin_of_the_previous_nocs() {
             [t, (t * 7.3).fract(), (0.999 - t * 0.5).max(0.0)]
         })
         .collect();
-    let prior = nocs_log_prior(&nocs, bins, 0.05, 2, &Device::Cpu).unwrap();
-    assert_eq!(prior.dims(), &[2, 100, bins, 3]);
-    let v = prior
-        .reshape((nocs.len(), bins * 3))
-        .unwrap()
-        .to_vec2::<f32>()
-        .unwrap();
+    // One row of bins·3 values per point, and the first argmax of one axis' column.
+    let table = |sigma: f64, eps: f64| {
+        let prior = nocs_log_prior(&nocs, bins, sigma, eps, 2, &Device::Cpu).unwrap();
+        assert_eq!(prior.dims(), &[2, 100, bins, 3]);
+        prior
+            .reshape((nocs.len(), bins * 3))
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap()
+    };
+    let argmax = |col: &[f32]| {
+        (0..bins)
+            .max_by(|&x, &y| col[x].total_cmp(&col[y]).then(y.cmp(&x)))
+            .unwrap()
+    };
+    let v = table(0.05, 0.0);
     for (i, p) in nocs.iter().enumerate() {
         for a in 0..3 {
             let col: Vec<f32> = (0..bins).map(|j| v[i][j * 3 + a]).collect();
-            let best = (0..bins)
-                .max_by(|&x, &y| col[x].total_cmp(&col[y]).then(y.cmp(&x)))
-                .unwrap();
-            assert_eq!(best, nocs_bin(p[a], bins), "point {i} axis {a}: {}", p[a]);
+            assert_eq!(
+                argmax(&col),
+                nocs_bin(p[a], bins),
+                "point {i} axis {a}: {}",
+                p[a]
+            );
             // The naive formula at an arbitrary bin.
             let c = (17.0 + 0.5) / 63.0;
             let want = -(c - p[a] as f64).powi(2) / (2.0 * 0.05 * 0.05);
@@ -280,6 +291,36 @@ fn logit_prior_peaks_at_the_bin_of_the_previous_nocs() {
                 "{} vs {want}",
                 col[17]
             );
+        }
+    }
+    // The robust mixture: the naive ln((1 − ε)·g_j/Σg + ε/bins), the same argmax, far bins at ≈ ln(ε/bins).
+    let (sigma, eps) = (0.02, 0.15);
+    let robust = table(sigma, eps);
+    for (i, p) in nocs.iter().enumerate() {
+        for a in 0..3 {
+            let g: Vec<f64> = (0..bins)
+                .map(|j| {
+                    let c = (j as f64 + 0.5) / 63.0;
+                    (-(c - p[a] as f64).powi(2) / (2.0 * sigma * sigma)).exp()
+                })
+                .collect();
+            let z: f64 = g.iter().sum();
+            for j in 0..bins {
+                let want = ((1.0 - eps) * g[j] / z + eps / bins as f64).ln();
+                let got = robust[i][j * 3 + a] as f64;
+                assert!(
+                    (got - want).abs() < 1e-4,
+                    "point {i} axis {a} bin {j}: {got} vs {want}"
+                );
+            }
+            let col: Vec<f32> = (0..bins).map(|j| robust[i][j * 3 + a]).collect();
+            assert_eq!(
+                argmax(&col),
+                nocs_bin(p[a], bins),
+                "robust: point {i} axis {a}"
+            );
+            let floor = (eps / bins as f64).ln() as f32;
+            assert!(col.iter().all(|&v| v >= floor - 1e-4));
         }
     }
 }
@@ -420,11 +461,19 @@ fn with_a_zero_decoder_the_warp_field_places_queries_at_the_base() {
 #[test]
 fn new_options_default_off_in_old_configs_and_are_checked() {
     let mut v = serde_json::to_value(Config::tiny()).unwrap();
-    for k in ["nocs_logit_prior", "warp_base_knn", "warp_base_sigma"] {
+    for k in [
+        "nocs_logit_prior",
+        "nocs_prior_floor",
+        "warp_base_knn",
+        "warp_base_sigma",
+        "soft_decode_window",
+    ] {
         assert!(v.as_object_mut().unwrap().remove(k).is_some(), "{k}");
     }
     let old: Config = serde_json::from_value(v).unwrap();
     assert_eq!(old.fusion.nocs_logit_prior, 0.0);
+    assert_eq!(old.fusion.nocs_prior_floor, 0.0);
+    assert_eq!(old.fusion.soft_decode_window, 0);
     assert_eq!(old.warp_base_knn, 0);
     assert_eq!(Config::paper().warp_base_knn, 0);
     assert_eq!(Config::paper().fusion.nocs_logit_prior, 0.0);
@@ -437,7 +486,68 @@ fn new_options_default_off_in_old_configs_and_are_checked() {
     assert!(
         matches!(build(&bad), Err(gaptdar::Error::Config(m)) if m.contains("nocs_logit_prior"))
     );
+    for floor in [1.0, -0.1, f64::NAN] {
+        let mut bad = test_config();
+        bad.fusion.nocs_prior_floor = floor;
+        assert!(
+            matches!(build(&bad), Err(gaptdar::Error::Config(m)) if m.contains("nocs_prior_floor")),
+            "{floor}"
+        );
+    }
+    let mut bad = test_config();
+    bad.fusion.soft_decode_window = bad.fusion.nocs_bins;
+    assert!(
+        matches!(build(&bad), Err(gaptdar::Error::Config(m)) if m.contains("soft_decode_window"))
+    );
     let mut bad = test_config();
     bad.warp_base_sigma = 0.0;
     assert!(matches!(build(&bad), Err(gaptdar::Error::Config(m)) if m.contains("warp_base_sigma")));
+}
+
+#[test]
+fn soft_decoding_matches_a_naive_windowed_mean() {
+    use gaptdar::nn::bins::{decode_bins, decode_bins_soft};
+    let (b, n, bins) = (2usize, 5usize, 64usize);
+    // Deterministic pseudo-random logits with one clear peak per point and axis.
+    let mut data = vec![0f32; b * n * bins * 3];
+    for (i, v) in data.iter_mut().enumerate() {
+        let (point, j, a) = (i / (bins * 3), (i / 3) % bins, i % 3);
+        let peak = (point * 13 + a * 29) % bins;
+        let noise = ((i as f32 * 0.618).fract() - 0.5) * 0.8;
+        *v = -((j as f32 - peak as f32).powi(2)) / 6.0 + noise;
+    }
+    let logits =
+        candle_core::Tensor::from_vec(data.clone(), (b, n, bins, 3), &Device::Cpu).unwrap();
+    let argmax = gaptdar::models::garmenttracking::to_rows(&decode_bins(&logits).unwrap()).unwrap();
+    for w in [0usize, 1, 3, 63] {
+        let got = decode_bins_soft(&logits, w).unwrap();
+        assert_eq!(got.len(), b * n);
+        for (p, g) in got.iter().enumerate() {
+            for a in 0..3 {
+                let col: Vec<f64> = (0..bins)
+                    .map(|j| data[(p * bins + j) * 3 + a] as f64)
+                    .collect();
+                let top = (0..bins)
+                    .max_by(|&x, &y| col[x].total_cmp(&col[y]).then(y.cmp(&x)))
+                    .unwrap();
+                assert!((argmax[p][a] - top as f32 / 63.0).abs() < 1e-6);
+                let (lo, hi) = (top.saturating_sub(w), (top + w).min(bins - 1));
+                let z: f64 = (lo..=hi).map(|j| col[j].exp()).sum();
+                let want = (lo..=hi)
+                    .map(|j| col[j].exp() * (j as f64 + 0.5) / 63.0)
+                    .sum::<f64>()
+                    / z;
+                let want = want.clamp(0.0, 1.0);
+                assert!(
+                    (g[a] as f64 - want).abs() < 1e-5,
+                    "w {w} point {p} axis {a}: {} vs {want}",
+                    g[a]
+                );
+                if w == 0 {
+                    // The argmax bin's centre: half a bin above the released decoding.
+                    assert!((g[a] - (top as f32 + 0.5) / 63.0).abs() < 1e-6 || top == 63);
+                }
+            }
+        }
+    }
 }

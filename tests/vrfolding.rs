@@ -158,6 +158,15 @@ fn training_pairs_stay_in_videos_and_intervals() {
         vec![(1, 2), (2, 3), (4, 5)]
     );
     assert!(ds.frame_pairs(Split::Test).unwrap().is_empty());
+    // Strides: stride 1 first (the same list), then the pairs 2 apart inside one video and intervals; none 3 apart.
+    assert_eq!(
+        ds.frame_pairs_strided(Split::Train, 1).unwrap(),
+        ds.frame_pairs(Split::Train).unwrap()
+    );
+    assert_eq!(
+        ds.frame_pairs_strided(Split::Train, 3).unwrap(),
+        vec![(1, 2), (2, 3), (4, 5), (1, 3)]
+    );
 }
 
 #[test]

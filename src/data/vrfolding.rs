@@ -616,12 +616,26 @@ impl Dataset {
     /// Training pairs `(k, k+1)` of one split: consecutive samples of the same video, both inside grip
     /// intervals (GarmentTracking pairs `idx` with `idx + 1` and drops frames outside intervals in training).
     pub fn frame_pairs(&self, split: Split) -> Result<Vec<(usize, usize)>> {
+        self.frame_pairs_strided(split, 1)
+    }
+
+    /// Training pairs `(k, k+s)` for every stride `s` in `1..=max_stride`: samples of the same video `s` apart
+    /// with every sample from `k` to `k+s` inside grip intervals (stride 1 = [`Dataset::frame_pairs`], in the same
+    /// order, the longer strides after it). Longer strides stand for the same motion filmed at a lower frame rate.
+    pub fn frame_pairs_strided(
+        &self,
+        split: Split,
+        max_stride: usize,
+    ) -> Result<Vec<(usize, usize)>> {
         let ids = self.grip_interval_ids()?;
+        let videos = self.split_videos(split);
         let mut pairs = Vec::new();
-        for video in self.split_videos(split) {
-            for i in video.frames.start..video.frames.end.saturating_sub(1) {
-                if ids[i] >= 0 && ids[i + 1] >= 0 {
-                    pairs.push((i, i + 1));
+        for s in 1..=max_stride {
+            for video in &videos {
+                for i in video.frames.start..video.frames.end.saturating_sub(s) {
+                    if ids[i..=i + s].iter().all(|&id| id >= 0) {
+                        pairs.push((i, i + s));
+                    }
                 }
             }
         }

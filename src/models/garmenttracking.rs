@@ -72,6 +72,18 @@ pub struct FusionConfig {
     /// the correction instead of learning to copy the previous NOCS through 64 bins.
     #[serde(default)]
     pub nocs_logit_prior: f64,
+    /// Not in the released code: the weight ε of a uniform component in the logit prior,
+    /// `ln((1 − ε)·Gaussian + ε/bins)`, so that where the nearest previous NOCS is far off (a fold brings another
+    /// layer under the point) the cross-entropy is bounded by `−ln(ε/bins)` instead of growing with the squared
+    /// distance — otherwise those points dominate the loss and the head learns to flatten the prior everywhere
+    /// (docs/models.md, "Decisions"). 0 = the bare Gaussian.
+    #[serde(default)]
+    pub nocs_prior_floor: f64,
+    /// Not in the released code: tracking decodes point NOCS as the softmax-weighted mean of the bin centres within
+    /// this many bins of the argmax ([`crate::nn::bins::decode_bins_soft`]); 0 = the released `argmax/(bins−1)`,
+    /// which sits on a bin's lower edge and so half a bin low (docs/models.md, "Decisions").
+    #[serde(default)]
+    pub soft_decode_window: usize,
     /// Fused per-point feature width.
     pub feature_dim: usize,
     /// NOCS bins per axis.
@@ -98,6 +110,8 @@ impl FusionConfig {
             attention_temperature: 1.0,
             search_nocs_prior: false,
             nocs_logit_prior: 0.0,
+            nocs_prior_floor: 0.0,
+            soft_decode_window: 0,
             feature_dim: 128,
             nocs_bins: 64,
             refiner_point: [256, 256, 1024],
@@ -124,6 +138,8 @@ impl FusionConfig {
             attention_temperature: 1.0,
             search_nocs_prior: true,
             nocs_logit_prior: 0.0,
+            nocs_prior_floor: 0.0,
+            soft_decode_window: 0,
             feature_dim: 64,
             nocs_bins: 64,
             refiner_point: [64, 64, 128],
@@ -169,9 +185,23 @@ impl FusionConfig {
         }
     }
 
+    /// Point NOCS rows from logits (B, N, bins, 3), by [`FusionConfig::soft_decode_window`].
+    pub fn decode_point_nocs(&self, logits: &Tensor) -> Result<Vec<[f32; 3]>> {
+        match self.soft_decode_window {
+            0 => to_rows(&decode_bins(logits)?),
+            w => crate::nn::bins::decode_bins_soft(logits, w),
+        }
+    }
+
     /// Checks the fields' consistency; `model` names the model in the error.
     pub fn check(&self, model: &str) -> Result<()> {
         let bad = |m: String| Err(Error::Config(format!("{model} config: {m}")));
+        if self.soft_decode_window >= self.nocs_bins {
+            return bad(format!(
+                "soft_decode_window {} must be below nocs_bins {}",
+                self.soft_decode_window, self.nocs_bins
+            ));
+        }
         if self.backbone.out_channels != self.d_model {
             return bad(format!(
                 "backbone out_channels {} must equal d_model {}",
@@ -188,6 +218,12 @@ impl FusionConfig {
             return bad(format!(
                 "nocs_logit_prior {} must be finite and ≥ 0",
                 self.nocs_logit_prior
+            ));
+        }
+        if !(0.0..1.0).contains(&self.nocs_prior_floor) {
+            return bad(format!(
+                "nocs_prior_floor {} must be in [0, 1)",
+                self.nocs_prior_floor
             ));
         }
         if self.nocs_bins < 2 || self.num_points == 0 || self.num_mesh_queries == 0 {
@@ -260,7 +296,9 @@ impl Config {
         Config {
             model: MODEL_NAME.into(),
             fusion: FusionConfig {
-                nocs_logit_prior: 0.05,
+                nocs_logit_prior: 0.03,
+                nocs_prior_floor: 0.2,
+                soft_decode_window: 2,
                 ..FusionConfig::tiny()
             },
             volume_size: 16,
@@ -481,8 +519,15 @@ impl NocsPredictor {
         // (B, N, bins·3) -> (B, N, bins, 3): the flat index is bin·3 + axis.
         let mut logits = logits.reshape((b, cfg.num_points, cfg.nocs_bins, 3))?;
         if let (Some(prior), true) = (&prior, cfg.nocs_logit_prior > 0.0) {
-            logits =
-                (logits + nocs_log_prior(prior, cfg.nocs_bins, cfg.nocs_logit_prior, b, dev)?)?;
+            logits = (logits
+                + nocs_log_prior(
+                    prior,
+                    cfg.nocs_bins,
+                    cfg.nocs_logit_prior,
+                    cfg.nocs_prior_floor,
+                    b,
+                    dev,
+                )?)?;
         }
         Ok((logits, features))
     }
@@ -505,11 +550,14 @@ fn nearest_previous_nocs(x: &Batch, b: usize) -> Result<Vec<[f32; 3]>> {
 
 /// The Gaussian log-prior (B, N, bins, 3) over the bins, centred on `nocs` (B·N rows), σ in NOCS units: bin `j`
 /// covers `[j, j+1)/(bins−1)` (the `trunc` encoding), so its centre is `(j + ½)/(bins−1)` and the prior's argmax is
-/// the bin that `nocs` falls in.
+/// the bin that `nocs` falls in. With `floor` = ε > 0 it is the log of the robust mixture
+/// `(1 − ε)·Gaussian + ε·uniform` (each normalised over the bins), whose far bins stay at `ln(ε/bins)` instead of
+/// `−d²/2σ²`; with ε = 0 it is the bare exponent `−d²/2σ²` (the same softmax).
 pub fn nocs_log_prior(
     nocs: &[[f32; 3]],
     bins: usize,
     sigma: f64,
+    floor: f64,
     b: usize,
     dev: &Device,
 ) -> Result<Tensor> {
@@ -518,13 +566,25 @@ pub fn nocs_log_prior(
     let centres: Vec<f64> = (0..bins)
         .map(|j| (j as f64 + 0.5) / (bins - 1) as f64)
         .collect();
-    let mut data = Vec::with_capacity(nocs.len() * bins * 3);
-    for p in nocs {
-        for &centre in &centres {
-            data.extend(
-                p.iter()
-                    .map(|&x| (-(centre - x as f64).powi(2) * scale) as f32),
-            );
+    let mut data = vec![0f32; nocs.len() * bins * 3];
+    let mut exponent = vec![0f64; bins];
+    for (i, p) in nocs.iter().enumerate() {
+        for (a, &x) in p.iter().enumerate() {
+            for (e, &centre) in exponent.iter_mut().zip(&centres) {
+                *e = -(centre - x as f64).powi(2) * scale;
+            }
+            if floor > 0.0 {
+                // ln((1−ε)·exp(e_j)/Z + ε/bins), Z = Σ exp(e_j) taken relative to the largest exponent.
+                let top = exponent.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                let z: f64 = exponent.iter().map(|e| (e - top).exp()).sum();
+                for e in exponent.iter_mut() {
+                    *e = ((1.0 - floor) * (*e - top).exp() / z + floor / bins as f64).ln();
+                }
+            }
+            // Layout (B, N, bins, 3): row i, bin j, axis a.
+            for (j, e) in exponent.iter().enumerate() {
+                data[(i * bins + j) * 3 + a] = *e as f32;
+            }
         }
     }
     Ok(Tensor::from_vec(data, (b, n, bins, 3), dev)?)
@@ -980,7 +1040,7 @@ impl PoseTracker for GarmentTracking {
         let x = self.cfg.fusion.observation_batch(MODEL_NAME, obs)?;
         let (x, frames) = self.localise(&x);
         let out = self.forward(&x, false)?;
-        let nocs = to_rows(&decode_bins(&out.refined_logits)?)?;
+        let nocs = self.cfg.fusion.decode_point_nocs(&out.refined_logits)?;
         let refined = to_rows(&out.refined_mesh_nocs)?;
         // Queries: the refined mesh NOCS on the steps that refine, else the carried ones (as the released code).
         let queries = if obs.refine_mesh {

@@ -20,6 +20,45 @@ pub fn decode_bins(logits: &Tensor) -> Result<Tensor> {
     Ok((idx / (bins - 1) as f64)?)
 }
 
+/// Decodes logits (B, N, bins, 3) to sub-bin NOCS rows: the softmax-weighted mean of the bin centres
+/// `(j + ½)/(bins − 1)` within `window` bins of the argmax (0 = the argmax bin's centre), clamped to \[0, 1\].
+pub fn decode_bins_soft(logits: &Tensor, window: usize) -> Result<Vec<[f32; 3]>> {
+    let (b, n, bins, _) = logits.dims4()?;
+    // (B, N, bins, 3) -> (B·N, 3, bins) rows of one axis each.
+    let v = logits
+        .transpose(2, 3)?
+        .contiguous()?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    let scale = (bins - 1) as f64;
+    let mut out = Vec::with_capacity(b * n);
+    for point in v.chunks_exact(3 * bins) {
+        let mut p = [0f32; 3];
+        for (a, row) in point.chunks_exact(bins).enumerate() {
+            let (arg, &top) =
+                row.iter()
+                    .enumerate()
+                    .fold((0, &f32::NEG_INFINITY), |best, (j, x)| {
+                        if *x > *best.1 {
+                            (j, x)
+                        } else {
+                            best
+                        }
+                    });
+            let (lo, hi) = (arg.saturating_sub(window), (arg + window).min(bins - 1));
+            let (mut acc, mut wsum) = (0f64, 0f64);
+            for (j, &x) in row.iter().enumerate().take(hi + 1).skip(lo) {
+                let w = ((x - top) as f64).exp();
+                acc += w * (j as f64 + 0.5) / scale;
+                wsum += w;
+            }
+            p[a] = ((acc / wsum).clamp(0.0, 1.0)) as f32;
+        }
+        out.push(p);
+    }
+    Ok(out)
+}
+
 /// Mean cross-entropy over points × axes of logits (B, N, bins, 3) against NOCS targets (B·N rows).
 pub fn bin_cross_entropy(logits: &Tensor, target: &[[f32; 3]]) -> Result<Tensor> {
     let (b, n, bins, _) = logits.dims4()?;

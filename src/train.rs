@@ -370,11 +370,12 @@ pub fn train(
     }
     let val_from_split = !val_pairs.is_empty();
     if !val_from_split {
-        // Hold out every tenth train pair, seeded, so validation still measures unseen frames.
+        // Hold out every tenth consecutive train pair, seeded, so validation still measures unseen frames (longer
+        // strides stay in training: validation uses consecutive pairs only).
         let mut r = ChaCha8Rng::seed_from_u64(opts.seed ^ 0x5eed);
         let (mut t, mut v) = (Vec::new(), Vec::new());
         for p in train_pairs {
-            if r.random_range(0..10) == 0 {
+            if p.2 == p.1 + 1 && r.random_range(0..10) == 0 {
                 v.push(p)
             } else {
                 t.push(p)

@@ -151,4 +151,20 @@ fn trains_and_reports() {
     )
     .unwrap();
     assert_eq!(r.steps, 0);
+    // Strides up to 3 add the fixture's one pair two frames apart, (1, 3), to training; the held-out validation
+    // pairs stay consecutive, so the split of the three consecutive pairs is the same as above.
+    let r3 = train(
+        &model,
+        &vm,
+        &[fixture()],
+        &TrainOptions {
+            steps: 0,
+            max_stride: 3,
+            ..opts
+        },
+        |_| {},
+    )
+    .unwrap();
+    assert_eq!(r3.train_pairs, report.train_pairs + 1);
+    assert_eq!(r3.val_pairs, report.val_pairs);
 }

@@ -348,7 +348,7 @@ impl Config {
 // NOCS bins
 // ---------------------------------------------------------------------------------------------------------------
 
-pub use crate::nn::bins::{bin_cross_entropy, decode_bins, nocs_bin, rows, to_rows};
+pub use crate::nn::bins::{bin_centre, bin_cross_entropy, decode_bins, nocs_bin, rows, to_rows};
 
 // ---------------------------------------------------------------------------------------------------------------
 // Inputs
@@ -563,9 +563,7 @@ pub fn nocs_log_prior(
 ) -> Result<Tensor> {
     let n = nocs.len() / b.max(1);
     let scale = 1.0 / (2.0 * sigma * sigma);
-    let centres: Vec<f64> = (0..bins)
-        .map(|j| (j as f64 + 0.5) / (bins - 1) as f64)
-        .collect();
+    let centres: Vec<f64> = (0..bins).map(|j| bin_centre(j, bins)).collect();
     let mut data = vec![0f32; nocs.len() * bins * 3];
     let mut exponent = vec![0f64; bins];
     for (i, p) in nocs.iter().enumerate() {

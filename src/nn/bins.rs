@@ -13,6 +13,11 @@ pub fn nocs_bin(p: f32, bins: usize) -> usize {
     (b.max(0.0) as usize).min(bins - 1)
 }
 
+/// Centre of bin `j` under [`nocs_bin`]'s encoding: bin `j` holds `[j, j+1)/(bins−1)`, so `(j + ½)/(bins−1)`.
+pub fn bin_centre(j: usize, bins: usize) -> f64 {
+    (j as f64 + 0.5) / (bins - 1) as f64
+}
+
 /// Decodes logits (B, N, bins, 3) by argmax to NOCS `idx / (bins − 1)`, (B, N, 3).
 pub fn decode_bins(logits: &Tensor) -> Result<Tensor> {
     let bins = logits.dim(2)?;
@@ -21,7 +26,7 @@ pub fn decode_bins(logits: &Tensor) -> Result<Tensor> {
 }
 
 /// Decodes logits (B, N, bins, 3) to sub-bin NOCS rows: the softmax-weighted mean of the bin centres
-/// `(j + ½)/(bins − 1)` within `window` bins of the argmax (0 = the argmax bin's centre), clamped to \[0, 1\].
+/// ([`bin_centre`]) within `window` bins of the argmax (0 = the argmax bin's centre), clamped to \[0, 1\].
 pub fn decode_bins_soft(logits: &Tensor, window: usize) -> Result<Vec<[f32; 3]>> {
     let (b, n, bins, _) = logits.dims4()?;
     // (B, N, bins, 3) -> (B·N, 3, bins) rows of one axis each.
@@ -30,7 +35,6 @@ pub fn decode_bins_soft(logits: &Tensor, window: usize) -> Result<Vec<[f32; 3]>>
         .contiguous()?
         .flatten_all()?
         .to_vec1::<f32>()?;
-    let scale = (bins - 1) as f64;
     let mut out = Vec::with_capacity(b * n);
     for point in v.chunks_exact(3 * bins) {
         let mut p = [0f32; 3];
@@ -49,7 +53,7 @@ pub fn decode_bins_soft(logits: &Tensor, window: usize) -> Result<Vec<[f32; 3]>>
             let (mut acc, mut wsum) = (0f64, 0f64);
             for (j, &x) in row.iter().enumerate().take(hi + 1).skip(lo) {
                 let w = ((x - top) as f64).exp();
-                acc += w * (j as f64 + 0.5) / scale;
+                acc += w * bin_centre(j, bins);
                 wsum += w;
             }
             p[a] = ((acc / wsum).clamp(0.0, 1.0)) as f32;

@@ -5,7 +5,7 @@ use candle_core::{DType, Device};
 use candle_nn::{Optimizer, VarBuilder, VarMap};
 use gaptdar::data::sample::SurfaceSamples;
 use gaptdar::data::Dataset;
-use gaptdar::models::garmenttracking::{Batch, Config, GarmentTracking};
+use gaptdar::models::garmenttracking::{Batch, Config, GarmentTracking, NocsHead};
 use gaptdar::track::{sample_frame, track_video, PoseTracker, TrackOptions};
 use std::path::PathBuf;
 
@@ -467,6 +467,7 @@ fn new_options_default_off_in_old_configs_and_are_checked() {
         "warp_base_knn",
         "warp_base_sigma",
         "soft_decode_window",
+        "tracked_nocs_head",
     ] {
         assert!(v.as_object_mut().unwrap().remove(k).is_some(), "{k}");
     }
@@ -474,6 +475,7 @@ fn new_options_default_off_in_old_configs_and_are_checked() {
     assert_eq!(old.fusion.nocs_logit_prior, 0.0);
     assert_eq!(old.fusion.nocs_prior_floor, 0.0);
     assert_eq!(old.fusion.soft_decode_window, 0);
+    assert_eq!(old.fusion.tracked_nocs_head, NocsHead::Refined);
     assert_eq!(old.warp_base_knn, 0);
     assert_eq!(Config::paper().warp_base_knn, 0);
     assert_eq!(Config::paper().fusion.nocs_logit_prior, 0.0);
@@ -549,5 +551,96 @@ fn soft_decoding_matches_a_naive_windowed_mean() {
                 }
             }
         }
+    }
+}
+
+#[test]
+fn tracked_nocs_heads_decode_their_logits_and_the_ensemble_the_geometric_mean() {
+    use gaptdar::models::garmenttracking::{FusionConfig, Output};
+    let (n, bins) = (7usize, 64usize);
+    // Two heads with peaks a few bins apart, so the ensemble differs from both.
+    let head = |shift: usize, seed: f32| -> Vec<f32> {
+        (0..n * bins * 3)
+            .map(|i| {
+                let (point, j, a) = (i / (bins * 3), (i / 3) % bins, i % 3);
+                let peak = ((point * 11 + a * 23 + shift) % (bins - 8)) as f32;
+                let noise = ((i as f32 * seed).fract() - 0.5) * 0.6;
+                -((j as f32 - peak).powi(2)) / 5.0 + noise
+            })
+            .collect()
+    };
+    let (stage1, refined) = (head(0, 0.618), head(3, 0.414));
+    let t = |d: &[f32]| candle_core::Tensor::from_vec(d.to_vec(), (1, n, bins, 3), &Device::Cpu);
+    let out = Output {
+        logits: t(&stage1).unwrap(),
+        refined_logits: t(&refined).unwrap(),
+        refined_mesh_nocs: candle_core::Tensor::zeros((1, 1, 3), DType::F32, &Device::Cpu).unwrap(),
+        features: candle_core::Tensor::zeros((1, n, 1), DType::F32, &Device::Cpu).unwrap(),
+    };
+    // Naive: per point and axis, the windowed mean of bin centres under the weights `weight(j)`.
+    let naive = |weight: &dyn Fn(usize, usize, usize) -> f64, w: usize| -> Vec<[f64; 3]> {
+        (0..n)
+            .map(|p| {
+                [0, 1, 2].map(|a| {
+                    let top = (0..bins)
+                        .max_by(|&x, &y| {
+                            weight(p, x, a).total_cmp(&weight(p, y, a)).then(y.cmp(&x))
+                        })
+                        .unwrap();
+                    let (lo, hi) = (top.saturating_sub(w), (top + w).min(bins - 1));
+                    let z: f64 = (lo..=hi).map(|j| weight(p, j, a)).sum();
+                    let m: f64 = (lo..=hi)
+                        .map(|j| weight(p, j, a) * (j as f64 + 0.5) / 63.0)
+                        .sum();
+                    (m / z).clamp(0.0, 1.0)
+                })
+            })
+            .collect()
+    };
+    let softmax = |d: &[f32], p: usize, j: usize, a: usize| -> f64 {
+        let at = |j: usize| d[(p * bins + j) * 3 + a] as f64;
+        let z: f64 = (0..bins).map(|k| at(k).exp()).sum();
+        at(j).exp() / z
+    };
+    // A head's weight of bin j for point p, axis a.
+    type BinWeight<'a> = Box<dyn Fn(usize, usize, usize) -> f64 + 'a>;
+    for w in [1usize, 2] {
+        let mut cfg = FusionConfig::tiny();
+        cfg.soft_decode_window = w;
+        let cases: [(NocsHead, BinWeight); 3] = [
+            (
+                NocsHead::Refined,
+                Box::new(|p, j, a| softmax(&refined, p, j, a)),
+            ),
+            (
+                NocsHead::Stage1,
+                Box::new(|p, j, a| softmax(&stage1, p, j, a)),
+            ),
+            (
+                NocsHead::Ensemble,
+                Box::new(|p, j, a| (softmax(&stage1, p, j, a) * softmax(&refined, p, j, a)).sqrt()),
+            ),
+        ];
+        let mut decoded = Vec::new();
+        for (h, weight) in &cases {
+            cfg.tracked_nocs_head = *h;
+            let got = cfg.tracked_point_nocs(&out).unwrap();
+            let want = naive(weight.as_ref(), w);
+            for (p, (g, e)) in got.iter().zip(&want).enumerate() {
+                for a in 0..3 {
+                    assert!(
+                        (g[a] as f64 - e[a]).abs() < 1e-5,
+                        "{h:?} w {w} point {p} axis {a}: {} vs {}",
+                        g[a],
+                        e[a]
+                    );
+                }
+            }
+            decoded.push(got);
+        }
+        assert!(
+            decoded[2] != decoded[0] && decoded[2] != decoded[1],
+            "the ensemble is its own decoding"
+        );
     }
 }

@@ -30,7 +30,7 @@ use crate::geom::tps::Tps;
 use crate::geom::voting::{vote_losses, vote_plane, VoteHeads, VoteTargets};
 use crate::geom::TriMesh;
 use crate::models::garmenttracking::{
-    check_batch, decode_bins, rows, to_rows, Batch, FusionConfig, FusionStage,
+    check_batch, rows, to_rows, Batch, FusionConfig, FusionStage,
 };
 use crate::nn::grid2d::{
     bilinear_sample, depth_log_l1, sobel_gradient_loss, splat_bilinear, GridBox,
@@ -857,7 +857,8 @@ impl GaptDar {
         let out = self.fusion.forward(x, false)?;
         let b = x.batch_size;
         let dev = &self.device;
-        let nocs = decode_bins(&out.refined_logits)?;
+        // The fusion stage's decoding options (defaults: the refined logits' argmax, as GarmentTracking's code).
+        let nocs = rows(&self.cfg.fusion.tracked_point_nocs(&out)?, b, dev)?;
         let refined = to_rows(&out.refined_mesh_nocs)?;
         // Queries: the refined mesh NOCS on the steps that refine, else the carried ones (as GarmentTracking).
         let queries = if refine_mesh {

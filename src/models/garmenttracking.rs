@@ -44,6 +44,20 @@ fn default_warp_base_sigma() -> f32 {
 /// The model name stored in `config.json`.
 pub const MODEL_NAME: &str = "garmenttracking";
 
+/// Which head's logits tracking decodes the point NOCS from ([`FusionConfig::tracked_nocs_head`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum NocsHead {
+    /// The refiner's logits, as the released code tracks.
+    #[default]
+    Refined,
+    /// The stage-1 predictor's logits.
+    Stage1,
+    /// The mean of both heads' logits: the softmax of the mean is the normalised geometric mean of the two
+    /// heads' distributions (a product of experts of two heads trained on the same target).
+    Ensemble,
+}
+
 /// Settings of the fusion stage (stage 1 NOCS predictor and stage 2 refiner), shared with GaPT-DAR, whose §4.1
 /// is this stage. Flattened into each model's `config.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -84,6 +98,10 @@ pub struct FusionConfig {
     /// which sits on a bin's lower edge and so half a bin low (docs/models.md, "Decisions").
     #[serde(default)]
     pub soft_decode_window: usize,
+    /// Not in the released code (which tracks with the refined logits, the default): the head whose logits give
+    /// the tracked point NOCS. Inference only; both heads are trained either way (docs/models.md, "Decisions").
+    #[serde(default)]
+    pub tracked_nocs_head: NocsHead,
     /// Fused per-point feature width.
     pub feature_dim: usize,
     /// NOCS bins per axis.
@@ -112,6 +130,7 @@ impl FusionConfig {
             nocs_logit_prior: 0.0,
             nocs_prior_floor: 0.0,
             soft_decode_window: 0,
+            tracked_nocs_head: NocsHead::Refined,
             feature_dim: 128,
             nocs_bins: 64,
             refiner_point: [256, 256, 1024],
@@ -140,6 +159,7 @@ impl FusionConfig {
             nocs_logit_prior: 0.0,
             nocs_prior_floor: 0.0,
             soft_decode_window: 0,
+            tracked_nocs_head: NocsHead::Refined,
             feature_dim: 64,
             nocs_bins: 64,
             refiner_point: [64, 64, 128],
@@ -190,6 +210,18 @@ impl FusionConfig {
         match self.soft_decode_window {
             0 => to_rows(&decode_bins(logits)?),
             w => crate::nn::bins::decode_bins_soft(logits, w),
+        }
+    }
+
+    /// The tracked point NOCS rows of a forward pass: the logits of [`FusionConfig::tracked_nocs_head`], decoded by
+    /// [`FusionConfig::decode_point_nocs`].
+    pub fn tracked_point_nocs(&self, out: &Output) -> Result<Vec<[f32; 3]>> {
+        match self.tracked_nocs_head {
+            NocsHead::Refined => self.decode_point_nocs(&out.refined_logits),
+            NocsHead::Stage1 => self.decode_point_nocs(&out.logits),
+            NocsHead::Ensemble => {
+                self.decode_point_nocs(&((&out.logits + &out.refined_logits)? * 0.5)?)
+            }
         }
     }
 
@@ -299,6 +331,7 @@ impl Config {
                 nocs_logit_prior: 0.03,
                 nocs_prior_floor: 0.2,
                 soft_decode_window: 2,
+                tracked_nocs_head: NocsHead::Ensemble,
                 ..FusionConfig::tiny()
             },
             volume_size: 16,
@@ -1038,7 +1071,7 @@ impl PoseTracker for GarmentTracking {
         let x = self.cfg.fusion.observation_batch(MODEL_NAME, obs)?;
         let (x, frames) = self.localise(&x);
         let out = self.forward(&x, false)?;
-        let nocs = self.cfg.fusion.decode_point_nocs(&out.refined_logits)?;
+        let nocs = self.cfg.fusion.tracked_point_nocs(&out)?;
         let refined = to_rows(&out.refined_mesh_nocs)?;
         // Queries: the refined mesh NOCS on the steps that refine, else the carried ones (as the released code).
         let queries = if obs.refine_mesh {

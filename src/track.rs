@@ -82,6 +82,10 @@ pub struct Prediction {
     pub mesh_points: Vec<[f32; 3]>,
     /// Refined NOCS of the mesh queries, where the model refines them.
     pub refined_mesh_nocs: Option<Vec<[f32; 3]>>,
+    /// The NOCS of the same points to carry to the next step (its [`Observation::prev_nocs`]) where they differ
+    /// from the reported `nocs` (GarmentTracking `tiny()` reports the posterior mean and carries the sharp mode);
+    /// `None` = carry `nocs`.
+    pub carried_nocs: Option<Vec<[f32; 3]>>,
     /// The 2D plane view, for models that deform in a plane (GaPT-DAR).
     pub plane_view: Option<PlaneView>,
     /// The reconstructed complete surface, for models that build one (GarmentNets' marching-cubes mesh), when
@@ -314,6 +318,15 @@ fn check_prediction(model: &str, p: &Prediction, obs: &Observation) -> Result<()
             obs.mesh_nocs.len()
         ));
     }
+    if let Some(c) = &p.carried_nocs {
+        if c.len() != obs.points.len() {
+            return bad(format!(
+                "carried {} NOCS for {} points",
+                c.len(),
+                obs.points.len()
+            ));
+        }
+    }
     if let Some(r) = &p.refined_mesh_nocs {
         if r.len() != obs.mesh_nocs.len() {
             return bad(format!(
@@ -436,7 +449,10 @@ pub fn track_video(
         if refine_mesh {
             mesh_nocs = tracked_nocs.clone();
         }
-        prev_nocs = pred.nocs.clone();
+        prev_nocs = pred
+            .carried_nocs
+            .clone()
+            .unwrap_or_else(|| pred.nocs.clone());
         out.push(TrackedFrame {
             input: cur.clone(),
             prediction: pred,
@@ -499,6 +515,7 @@ impl PoseTracker for NearestNeighborTracker {
             nocs,
             mesh_points,
             refined_mesh_nocs: None,
+            carried_nocs: None,
             plane_view: None,
             surface: None,
         })

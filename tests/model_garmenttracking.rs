@@ -468,6 +468,7 @@ fn new_options_default_off_in_old_configs_and_are_checked() {
         "warp_base_sigma",
         "soft_decode_window",
         "tracked_nocs_head",
+        "report_decode_window",
     ] {
         assert!(v.as_object_mut().unwrap().remove(k).is_some(), "{k}");
     }
@@ -476,6 +477,7 @@ fn new_options_default_off_in_old_configs_and_are_checked() {
     assert_eq!(old.fusion.nocs_prior_floor, 0.0);
     assert_eq!(old.fusion.soft_decode_window, 0);
     assert_eq!(old.fusion.tracked_nocs_head, NocsHead::Refined);
+    assert_eq!(old.fusion.report_decode_window, None);
     assert_eq!(old.warp_base_knn, 0);
     assert_eq!(Config::paper().warp_base_knn, 0);
     assert_eq!(Config::paper().fusion.nocs_logit_prior, 0.0);
@@ -500,6 +502,11 @@ fn new_options_default_off_in_old_configs_and_are_checked() {
     bad.fusion.soft_decode_window = bad.fusion.nocs_bins;
     assert!(
         matches!(build(&bad), Err(gaptdar::Error::Config(m)) if m.contains("soft_decode_window"))
+    );
+    let mut bad = test_config();
+    bad.fusion.report_decode_window = Some(bad.fusion.nocs_bins);
+    assert!(
+        matches!(build(&bad), Err(gaptdar::Error::Config(m)) if m.contains("report_decode_window"))
     );
     let mut bad = test_config();
     bad.warp_base_sigma = 0.0;
@@ -642,5 +649,31 @@ fn tracked_nocs_heads_decode_their_logits_and_the_ensemble_the_geometric_mean() 
             decoded[2] != decoded[0] && decoded[2] != decoded[1],
             "the ensemble is its own decoding"
         );
+        // Reporting: off, or the same window, reports the tracked NOCS and carries nothing else; window 63 reports
+        // the whole expectation of the same head's distribution and carries the tracked NOCS.
+        let tracked = cfg.tracked_point_nocs(&out).unwrap();
+        for report in [None, Some(w)] {
+            cfg.report_decode_window = report;
+            assert_eq!(
+                cfg.reported_point_nocs(&out, &tracked).unwrap(),
+                (tracked.clone(), None)
+            );
+        }
+        cfg.report_decode_window = Some(63);
+        let (reported, carried) = cfg.reported_point_nocs(&out, &tracked).unwrap();
+        assert_eq!(carried.as_ref(), Some(&tracked));
+        let want = naive(cases[2].1.as_ref(), 63);
+        for (p, (g, e)) in reported.iter().zip(&want).enumerate() {
+            for a in 0..3 {
+                assert!(
+                    (g[a] as f64 - e[a]).abs() < 1e-5,
+                    "report 63, point {p} axis {a}: {} vs {}",
+                    g[a],
+                    e[a]
+                );
+            }
+        }
+        assert_ne!(reported, tracked);
+        cfg.report_decode_window = None;
     }
 }

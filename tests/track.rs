@@ -51,6 +51,9 @@ impl PoseTracker for Recorder {
                     .map(|q| [q[0] + 0.01, q[1], q[2]])
                     .collect(),
             ),
+            // Even steps (0, 2, …) ask for other NOCS to be carried than they report.
+            carried_nocs: (self.seen.len() % 2 == 1)
+                .then(|| obs.points.iter().map(|p| [0.25, p[1], 0.75]).collect()),
             plane_view: None,
             surface: None,
         };
@@ -75,9 +78,13 @@ fn visits_grip_interval_frames_and_carries_predictions() {
         ["00001_Tshirt_000000_000010", "00001_Tshirt_000000_000015"]
     );
     assert_eq!(run.first.key, "00001_Tshirt_000000_000005");
-    // Step 0 sees the first frame's GT NOCS (noise level 0); step 1 sees step 0's predictions.
+    // Step 0 sees the first frame's GT NOCS (noise level 0); step 1 sees what step 0 asked to carry, where it
+    // asked (`carried_nocs`), else what it reported; the reported NOCS are what is scored.
     assert_eq!(rec.seen[0].0, run.first.gt_nocs);
-    assert_eq!(rec.seen[1].0, rec.outputs[0].nocs);
+    let carried = rec.outputs[0].carried_nocs.as_ref().unwrap();
+    assert_eq!(&rec.seen[1].0, carried);
+    assert_ne!(carried, &rec.outputs[0].nocs);
+    assert_eq!(run.frames[0].prediction.nocs, rec.outputs[0].nocs);
     // Refinement is carried for max_refine_mesh_step = 1 step only.
     assert!(rec.seen[0].3 && !rec.seen[1].3);
     assert_eq!(
@@ -310,4 +317,29 @@ fn propagation_matches_brute_force_and_checks_lengths() {
     }
     assert!(gaptdar::geom::knn::propagate(&src, &vals[1..], &queries).is_err());
     assert!(gaptdar::geom::knn::propagate(&[], &[], &queries).is_err());
+}
+
+struct BadCarry;
+impl PoseTracker for BadCarry {
+    fn name(&self) -> &str {
+        "bad-carry"
+    }
+    fn step(&mut self, obs: &Observation) -> gaptdar::Result<Prediction> {
+        Ok(Prediction {
+            nocs: vec![[0.5; 3]; obs.points.len()],
+            mesh_points: vec![[0.0; 3]; obs.mesh_nocs.len()],
+            carried_nocs: Some(vec![[0.5; 3]; 3]),
+            ..Default::default()
+        })
+    }
+}
+
+#[test]
+fn carried_nocs_of_the_wrong_length_are_a_typed_error() {
+    let ds = fixture();
+    let e = track_video(&ds, &ds.videos()[0], &mut BadCarry, &opts()).unwrap_err();
+    assert!(
+        matches!(e, Error::InvalidInput(ref m) if m.contains("bad-carry") && m.contains("carried")),
+        "{e}"
+    );
 }

@@ -371,8 +371,10 @@ pub struct Deformed {
 /// What one inference step returns.
 #[derive(Debug, Clone)]
 pub struct Inference {
-    /// Decoded (refined) NOCS of the observed points.
+    /// Decoded NOCS of the observed points (`FusionConfig::tracked_point_nocs`: the refined head by default).
     pub nocs: Vec<[f32; 3]>,
+    /// The NOCS to report where they differ from `nocs` (`FusionConfig::reported_point_nocs`; off by default).
+    pub reported_nocs: Option<Vec<[f32; 3]>>,
     /// The refiner's mesh NOCS of the queries.
     pub refined_mesh_nocs: Vec<[f32; 3]>,
     pub deformed: Deformed,
@@ -858,7 +860,9 @@ impl GaptDar {
         let b = x.batch_size;
         let dev = &self.device;
         // The fusion stage's decoding options (defaults: the refined logits' argmax, as GarmentTracking's code).
-        let nocs = rows(&self.cfg.fusion.tracked_point_nocs(&out)?, b, dev)?;
+        let tracked = self.cfg.fusion.tracked_point_nocs(&out)?;
+        let (reported, carried) = self.cfg.fusion.reported_point_nocs(&out, &tracked)?;
+        let nocs = rows(&tracked, b, dev)?;
         let refined = to_rows(&out.refined_mesh_nocs)?;
         // Queries: the refined mesh NOCS on the steps that refine, else the carried ones (as GarmentTracking).
         let queries = if refine_mesh {
@@ -868,7 +872,7 @@ impl GaptDar {
         };
         let pos2 = rows(&x.pos2, b, dev)?;
         let (aligned, fits) = self.prealign(&queries, &x.pos2, b)?;
-        let point_aligned = apply_fits(&fits, &to_rows(&nocs)?, b, dev)?;
+        let point_aligned = apply_fits(&fits, &tracked, b, dev)?;
         let q = rows(&queries, b, dev)?;
         let votes = self.votes(&out.features, &pos2, &aligned, &q, false)?;
         let planes = self.predicted_planes(&pos2, &aligned, &votes)?;
@@ -883,7 +887,8 @@ impl GaptDar {
             false,
         )?;
         Ok(Inference {
-            nocs: to_rows(&nocs)?,
+            nocs: tracked,
+            reported_nocs: carried.is_some().then_some(reported),
             refined_mesh_nocs: refined,
             deformed,
         })
@@ -958,10 +963,16 @@ impl PoseTracker for GaptDar {
     fn step(&mut self, obs: &Observation) -> Result<Prediction> {
         let x = self.cfg.fusion.observation_batch(MODEL_NAME, obs)?;
         let inf = self.infer(&x, obs.refine_mesh)?;
+        // Report the broader decoding where the config asks for one, carry the tracked NOCS.
+        let (nocs, carried_nocs) = match inf.reported_nocs {
+            Some(reported) => (reported, Some(inf.nocs)),
+            None => (inf.nocs, None),
+        };
         Ok(Prediction {
-            nocs: inf.nocs,
+            nocs,
             mesh_points: to_rows(&inf.deformed.points)?,
             refined_mesh_nocs: obs.refine_mesh.then_some(inf.refined_mesh_nocs),
+            carried_nocs,
             plane_view: inf.deformed.view,
             surface: None,
         })

@@ -762,6 +762,7 @@ impl PoseTracker for GarmentNets {
             nocs: inf.nocs,
             mesh_points: inf.mesh_points,
             refined_mesh_nocs: None,
+            carried_nocs: None,
             plane_view: None,
             surface: inf.surface,
         })

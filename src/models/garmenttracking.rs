@@ -58,6 +58,19 @@ pub enum NocsHead {
     Ensemble,
 }
 
+/// The point NOCS a tracking step reports and, where they differ, the ones it carries
+/// ([`FusionConfig::reported_point_nocs`]).
+pub type ReportedNocs = (Vec<[f32; 3]>, Option<Vec<[f32; 3]>>);
+
+/// Point NOCS rows from logits (B, N, bins, 3): the released `argmax/(bins − 1)` for window 0, else the windowed
+/// soft decoding ([`crate::nn::bins::decode_bins_soft`]).
+fn decode_window(logits: &Tensor, window: usize) -> Result<Vec<[f32; 3]>> {
+    match window {
+        0 => to_rows(&decode_bins(logits)?),
+        w => crate::nn::bins::decode_bins_soft(logits, w),
+    }
+}
+
 /// Settings of the fusion stage (stage 1 NOCS predictor and stage 2 refiner), shared with GaPT-DAR, whose §4.1
 /// is this stage. Flattened into each model's `config.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -102,6 +115,14 @@ pub struct FusionConfig {
     /// the tracked point NOCS. Inference only; both heads are trained either way (docs/models.md, "Decisions").
     #[serde(default)]
     pub tracked_nocs_head: NocsHead,
+    /// Not in the released code: the soft-decoding window of the point NOCS a tracking step *reports*
+    /// ([`Prediction::nocs`]) where it differs from the [`FusionConfig::soft_decode_window`] of those it carries to
+    /// the next step and places the warp field by ([`Prediction::carried_nocs`]); `None` = the same (every preset:
+    /// the bundled checkpoint was trained and carded without it). 63 reports the whole softmax expectation (the
+    /// posterior mean) while the next step's prior stays centred on the sharp windowed mode: the same tracking,
+    /// lower D_nocs (docs/models.md, "Decisions").
+    #[serde(default)]
+    pub report_decode_window: Option<usize>,
     /// Fused per-point feature width.
     pub feature_dim: usize,
     /// NOCS bins per axis.
@@ -131,6 +152,7 @@ impl FusionConfig {
             nocs_prior_floor: 0.0,
             soft_decode_window: 0,
             tracked_nocs_head: NocsHead::Refined,
+            report_decode_window: None,
             feature_dim: 128,
             nocs_bins: 64,
             refiner_point: [256, 256, 1024],
@@ -160,6 +182,7 @@ impl FusionConfig {
             nocs_prior_floor: 0.0,
             soft_decode_window: 0,
             tracked_nocs_head: NocsHead::Refined,
+            report_decode_window: None,
             feature_dim: 64,
             nocs_bins: 64,
             refiner_point: [64, 64, 128],
@@ -207,21 +230,34 @@ impl FusionConfig {
 
     /// Point NOCS rows from logits (B, N, bins, 3), by [`FusionConfig::soft_decode_window`].
     pub fn decode_point_nocs(&self, logits: &Tensor) -> Result<Vec<[f32; 3]>> {
-        match self.soft_decode_window {
-            0 => to_rows(&decode_bins(logits)?),
-            w => crate::nn::bins::decode_bins_soft(logits, w),
-        }
+        decode_window(logits, self.soft_decode_window)
     }
 
     /// The tracked point NOCS rows of a forward pass: the logits of [`FusionConfig::tracked_nocs_head`], decoded by
     /// [`FusionConfig::decode_point_nocs`].
     pub fn tracked_point_nocs(&self, out: &Output) -> Result<Vec<[f32; 3]>> {
-        match self.tracked_nocs_head {
-            NocsHead::Refined => self.decode_point_nocs(&out.refined_logits),
-            NocsHead::Stage1 => self.decode_point_nocs(&out.logits),
-            NocsHead::Ensemble => {
-                self.decode_point_nocs(&((&out.logits + &out.refined_logits)? * 0.5)?)
-            }
+        self.decode_point_nocs(&self.tracked_logits(out)?)
+    }
+
+    /// The logits (B, N, bins, 3) of [`FusionConfig::tracked_nocs_head`].
+    pub fn tracked_logits(&self, out: &Output) -> Result<Tensor> {
+        Ok(match self.tracked_nocs_head {
+            NocsHead::Refined => out.refined_logits.clone(),
+            NocsHead::Stage1 => out.logits.clone(),
+            NocsHead::Ensemble => ((&out.logits + &out.refined_logits)? * 0.5)?,
+        })
+    }
+
+    /// The point NOCS a tracking step reports and, where they differ from the `tracked` ones
+    /// ([`FusionConfig::tracked_point_nocs`] of the same output), the tracked ones to carry instead: by
+    /// [`FusionConfig::report_decode_window`].
+    pub fn reported_point_nocs(&self, out: &Output, tracked: &[[f32; 3]]) -> Result<ReportedNocs> {
+        match self.report_decode_window {
+            Some(w) if w != self.soft_decode_window => Ok((
+                decode_window(&self.tracked_logits(out)?, w)?,
+                Some(tracked.to_vec()),
+            )),
+            _ => Ok((tracked.to_vec(), None)),
         }
     }
 
@@ -232,6 +268,12 @@ impl FusionConfig {
             return bad(format!(
                 "soft_decode_window {} must be below nocs_bins {}",
                 self.soft_decode_window, self.nocs_bins
+            ));
+        }
+        if let Some(w) = self.report_decode_window.filter(|&w| w >= self.nocs_bins) {
+            return bad(format!(
+                "report_decode_window {w} must be below nocs_bins {}",
+                self.nocs_bins
             ));
         }
         if self.backbone.out_channels != self.d_model {
@@ -1071,7 +1113,9 @@ impl PoseTracker for GarmentTracking {
         let x = self.cfg.fusion.observation_batch(MODEL_NAME, obs)?;
         let (x, frames) = self.localise(&x);
         let out = self.forward(&x, false)?;
+        // Carried to the next step and placed by the warp field; the reported NOCS may be decoded more broadly.
         let nocs = self.cfg.fusion.tracked_point_nocs(&out)?;
+        let (reported, carried) = self.cfg.fusion.reported_point_nocs(&out, &nocs)?;
         let refined = to_rows(&out.refined_mesh_nocs)?;
         // Queries: the refined mesh NOCS on the steps that refine, else the carried ones (as the released code).
         let queries = if obs.refine_mesh {
@@ -1087,7 +1131,8 @@ impl PoseTracker for GarmentTracking {
             false,
         )?)?);
         Ok(Prediction {
-            nocs,
+            nocs: reported,
+            carried_nocs: carried,
             mesh_points,
             refined_mesh_nocs: obs.refine_mesh.then_some(refined),
             plane_view: None,

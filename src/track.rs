@@ -83,8 +83,8 @@ pub struct Prediction {
     /// Refined NOCS of the mesh queries, where the model refines them.
     pub refined_mesh_nocs: Option<Vec<[f32; 3]>>,
     /// The NOCS of the same points to carry to the next step (its [`Observation::prev_nocs`]) where they differ
-    /// from the reported `nocs` (GarmentTracking `tiny()` reports the posterior mean and carries the sharp mode);
-    /// `None` = carry `nocs`.
+    /// from the reported `nocs` (the fusion models with `FusionConfig::report_decode_window` set report the
+    /// expectation of their NOCS distribution and carry its sharp mode); `None` = carry `nocs`.
     pub carried_nocs: Option<Vec<[f32; 3]>>,
     /// The 2D plane view, for models that deform in a plane (GaPT-DAR).
     pub plane_view: Option<PlaneView>,

@@ -66,8 +66,9 @@ struct Args {
     /// A line for the model card on how the data was made (e.g. the generate commands).
     #[arg(long)]
     data_note: Option<String>,
-    /// Train without the rotation and NOCS-perturbation augmentation.
-    #[arg(long)]
+    /// Train without the rotation and NOCS-perturbation augmentation (conflicts with `--nocs-noise`, which it would
+    /// override).
+    #[arg(long, conflicts_with = "nocs_noise")]
     no_augment: bool,
     /// Scale of the released code's frame-k NOCS perturbation (1 = released: scale U(0.8, 1.2), offset U(0, 0.1);
     /// 0 = none, the Y rotation kept).

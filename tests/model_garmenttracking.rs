@@ -609,6 +609,18 @@ fn tracked_nocs_heads_decode_their_logits_and_the_ensemble_the_geometric_mean() 
         let z: f64 = (0..bins).map(|k| at(k).exp()).sum();
         at(j).exp() / z
     };
+    let assert_close = |got: &[[f32; 3]], want: &[[f64; 3]], what: &str| {
+        for (p, (g, e)) in got.iter().zip(want).enumerate() {
+            for a in 0..3 {
+                assert!(
+                    (g[a] as f64 - e[a]).abs() < 1e-5,
+                    "{what} point {p} axis {a}: {} vs {}",
+                    g[a],
+                    e[a]
+                );
+            }
+        }
+    };
     // A head's weight of bin j for point p, axis a.
     type BinWeight<'a> = Box<dyn Fn(usize, usize, usize) -> f64 + 'a>;
     for w in [1usize, 2] {
@@ -632,17 +644,7 @@ fn tracked_nocs_heads_decode_their_logits_and_the_ensemble_the_geometric_mean() 
         for (h, weight) in &cases {
             cfg.tracked_nocs_head = *h;
             let got = cfg.tracked_point_nocs(&out).unwrap();
-            let want = naive(weight.as_ref(), w);
-            for (p, (g, e)) in got.iter().zip(&want).enumerate() {
-                for a in 0..3 {
-                    assert!(
-                        (g[a] as f64 - e[a]).abs() < 1e-5,
-                        "{h:?} w {w} point {p} axis {a}: {} vs {}",
-                        g[a],
-                        e[a]
-                    );
-                }
-            }
+            assert_close(&got, &naive(weight.as_ref(), w), &format!("{h:?} w {w}"));
             decoded.push(got);
         }
         assert!(
@@ -655,24 +657,14 @@ fn tracked_nocs_heads_decode_their_logits_and_the_ensemble_the_geometric_mean() 
         for report in [None, Some(w)] {
             cfg.report_decode_window = report;
             assert_eq!(
-                cfg.reported_point_nocs(&out, &tracked).unwrap(),
+                cfg.reported_point_nocs(&out, tracked.clone()).unwrap(),
                 (tracked.clone(), None)
             );
         }
         cfg.report_decode_window = Some(63);
-        let (reported, carried) = cfg.reported_point_nocs(&out, &tracked).unwrap();
+        let (reported, carried) = cfg.reported_point_nocs(&out, tracked.clone()).unwrap();
         assert_eq!(carried.as_ref(), Some(&tracked));
-        let want = naive(cases[2].1.as_ref(), 63);
-        for (p, (g, e)) in reported.iter().zip(&want).enumerate() {
-            for a in 0..3 {
-                assert!(
-                    (g[a] as f64 - e[a]).abs() < 1e-5,
-                    "report 63, point {p} axis {a}: {} vs {}",
-                    g[a],
-                    e[a]
-                );
-            }
-        }
+        assert_close(&reported, &naive(cases[2].1.as_ref(), 63), "report 63,");
         assert_ne!(reported, tracked);
         cfg.report_decode_window = None;
     }

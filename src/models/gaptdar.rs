@@ -371,10 +371,11 @@ pub struct Deformed {
 /// What one inference step returns.
 #[derive(Debug, Clone)]
 pub struct Inference {
-    /// Decoded NOCS of the observed points (`FusionConfig::tracked_point_nocs`: the refined head by default).
+    /// Decoded NOCS of the observed points to report, and the tracked ones to carry where they differ, as
+    /// [`Prediction::nocs`] / [`Prediction::carried_nocs`] (`FusionConfig::reported_point_nocs`; by default the
+    /// refined head's argmax, nothing else carried).
     pub nocs: Vec<[f32; 3]>,
-    /// The NOCS to report where they differ from `nocs` (`FusionConfig::reported_point_nocs`; off by default).
-    pub reported_nocs: Option<Vec<[f32; 3]>>,
+    pub carried_nocs: Option<Vec<[f32; 3]>>,
     /// The refiner's mesh NOCS of the queries.
     pub refined_mesh_nocs: Vec<[f32; 3]>,
     pub deformed: Deformed,
@@ -861,7 +862,6 @@ impl GaptDar {
         let dev = &self.device;
         // The fusion stage's decoding options (defaults: the refined logits' argmax, as GarmentTracking's code).
         let tracked = self.cfg.fusion.tracked_point_nocs(&out)?;
-        let (reported, carried) = self.cfg.fusion.reported_point_nocs(&out, &tracked)?;
         let nocs = rows(&tracked, b, dev)?;
         let refined = to_rows(&out.refined_mesh_nocs)?;
         // Queries: the refined mesh NOCS on the steps that refine, else the carried ones (as GarmentTracking).
@@ -886,9 +886,10 @@ impl GaptDar {
             planes,
             false,
         )?;
+        let (reported, carried_nocs) = self.cfg.fusion.reported_point_nocs(&out, tracked)?;
         Ok(Inference {
-            nocs: tracked,
-            reported_nocs: carried.is_some().then_some(reported),
+            nocs: reported,
+            carried_nocs,
             refined_mesh_nocs: refined,
             deformed,
         })
@@ -963,16 +964,11 @@ impl PoseTracker for GaptDar {
     fn step(&mut self, obs: &Observation) -> Result<Prediction> {
         let x = self.cfg.fusion.observation_batch(MODEL_NAME, obs)?;
         let inf = self.infer(&x, obs.refine_mesh)?;
-        // Report the broader decoding where the config asks for one, carry the tracked NOCS.
-        let (nocs, carried_nocs) = match inf.reported_nocs {
-            Some(reported) => (reported, Some(inf.nocs)),
-            None => (inf.nocs, None),
-        };
         Ok(Prediction {
-            nocs,
+            nocs: inf.nocs,
             mesh_points: to_rows(&inf.deformed.points)?,
             refined_mesh_nocs: obs.refine_mesh.then_some(inf.refined_mesh_nocs),
-            carried_nocs,
+            carried_nocs: inf.carried_nocs,
             plane_view: inf.deformed.view,
             surface: None,
         })

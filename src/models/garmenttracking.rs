@@ -250,14 +250,17 @@ impl FusionConfig {
 
     /// The point NOCS a tracking step reports and, where they differ from the `tracked` ones
     /// ([`FusionConfig::tracked_point_nocs`] of the same output), the tracked ones to carry instead: by
-    /// [`FusionConfig::report_decode_window`].
-    pub fn reported_point_nocs(&self, out: &Output, tracked: &[[f32; 3]]) -> Result<ReportedNocs> {
+    /// [`FusionConfig::report_decode_window`]. Without a report window the tracked rows are returned as they are.
+    pub fn reported_point_nocs(
+        &self,
+        out: &Output,
+        tracked: Vec<[f32; 3]>,
+    ) -> Result<ReportedNocs> {
         match self.report_decode_window {
-            Some(w) if w != self.soft_decode_window => Ok((
-                decode_window(&self.tracked_logits(out)?, w)?,
-                Some(tracked.to_vec()),
-            )),
-            _ => Ok((tracked.to_vec(), None)),
+            Some(w) if w != self.soft_decode_window => {
+                Ok((decode_window(&self.tracked_logits(out)?, w)?, Some(tracked)))
+            }
+            _ => Ok((tracked, None)),
         }
     }
 
@@ -1115,7 +1118,6 @@ impl PoseTracker for GarmentTracking {
         let out = self.forward(&x, false)?;
         // Carried to the next step and placed by the warp field; the reported NOCS may be decoded more broadly.
         let nocs = self.cfg.fusion.tracked_point_nocs(&out)?;
-        let (reported, carried) = self.cfg.fusion.reported_point_nocs(&out, &nocs)?;
         let refined = to_rows(&out.refined_mesh_nocs)?;
         // Queries: the refined mesh NOCS on the steps that refine, else the carried ones (as the released code).
         let queries = if obs.refine_mesh {
@@ -1130,6 +1132,7 @@ impl PoseTracker for GarmentTracking {
             &queries,
             false,
         )?)?);
+        let (reported, carried) = self.cfg.fusion.reported_point_nocs(&out, nocs)?;
         Ok(Prediction {
             nocs: reported,
             carried_nocs: carried,

@@ -10,10 +10,11 @@ use anyhow::Result;
 use candle_core::{DType, Device};
 use candle_nn::{Optimizer, VarBuilder, VarMap};
 use clap::Parser;
+use gaptdar::contracts::{PairBatch, Trainable};
 use gaptdar::data::{Category, Dataset, Task};
 use gaptdar::models::garmenttracking::{Config, GarmentTracking};
 use gaptdar::track::{track_video, TrackOptions};
-use gaptdar::train::{pair_batch, Augment, PairBatch, Trainable};
+use gaptdar::train::{pair_batch, Augment};
 use std::path::PathBuf;
 use std::time::Instant;
 

@@ -14,11 +14,12 @@
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
 use clap::Parser;
+use gaptdar::contracts::PoseTracker;
 use gaptdar::data::{Category, Dataset, Split, Task};
 use gaptdar::metrics::Report;
 use gaptdar::models::gaptdar::{Deformation, GaptDar, Projection};
 use gaptdar::models::load_tracker;
-use gaptdar::track::{track_video, GtCorrespondence, PoseTracker, TrackOptions};
+use gaptdar::track::{track_video, GtCorrespondence, TrackOptions};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{json, Value};
 use std::path::PathBuf;
@@ -261,7 +262,10 @@ fn variants_of(name: &str, ablation: Option<&str>, device: &Device) -> Result<Ve
         }]);
     }
     let base = GaptDar::from_pretrained(name, device)?;
-    let (p0, d0) = (base.config().projection, base.config().deformation);
+    let (p0, d0) = (
+        base.config().inference.projection,
+        base.config().inference.deformation,
+    );
     let arms: Vec<(Projection, Deformation)> = match ablation {
         None => vec![(p0, d0)],
         Some("projection") => [Projection::Voting, Projection::Svd, Projection::Xoz]

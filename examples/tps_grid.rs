@@ -10,6 +10,7 @@
 use anyhow::Result;
 use candle_core::{Device, Tensor};
 use clap::Parser;
+use gaptdar::data::sample::sample_frame;
 use gaptdar::data::sample::SurfaceSamples;
 use gaptdar::data::{Dataset, Split};
 use gaptdar::geom::gt_plane::{gt_plane, GtPlaneOptions};
@@ -17,7 +18,6 @@ use gaptdar::geom::plane::Plane;
 use gaptdar::geom::prealign::PreAlignment;
 use gaptdar::geom::tps::Tps;
 use gaptdar::geom::TriMesh;
-use gaptdar::track::sample_frame;
 use std::path::PathBuf;
 
 #[derive(Parser)]

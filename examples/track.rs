@@ -211,7 +211,10 @@ fn main() -> Result<()> {
             img = viz::beside(&img, &viz::surface_panel(surface, &cam));
             gaptdar::geom::io::write_ply_ascii(
                 &args.out.join(format!("surface_{i:03}.ply")),
-                &surface.mesh,
+                &gaptdar::geom::TriMesh {
+                    verts: surface.verts.clone(),
+                    faces: surface.faces.clone(),
+                },
             )?;
         }
         viz::save_png(&img, &args.out.join(format!("frame_{i:03}.png")))?;

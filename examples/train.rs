@@ -11,13 +11,14 @@ use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
 use clap::Parser;
+use gaptdar::contracts::PoseTracker;
+use gaptdar::contracts::Trainable;
 use gaptdar::data::{Dataset, Split};
+use gaptdar::models::fusion::FusionConfig;
 use gaptdar::models::gaptdar::GaptDar;
 use gaptdar::models::garmentnets::{GarmentNets, Stage};
-use gaptdar::models::garmenttracking::{Config, FusionConfig, GarmentTracking};
-use gaptdar::track::PoseTracker;
+use gaptdar::models::garmenttracking::{Config, GarmentTracking};
 use gaptdar::track::{track_video, GtCorrespondence, TrackOptions};
-use gaptdar::train::Trainable;
 use gaptdar::train::{model_card, train, Augment, CardInfo, TrainOptions};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
@@ -99,8 +100,8 @@ struct Args {
 
 /// What the trainer needs of a model of the zoo.
 trait Zoo: Trainable + PoseTracker + Clone + Sized {
-    type Cfg: serde::Serialize + serde::de::DeserializeOwned + PartialEq + Clone;
-    const NAME: &'static str;
+    type Cfg: gaptdar::hub::ModelConfig + PartialEq;
+    const NAME: &'static str = <Self::Cfg as gaptdar::hub::ModelConfig>::MODEL;
     fn preset(name: &str) -> Result<Self::Cfg>;
     /// The fusion stage's settings, for the models that have one (the `--attention-*`/`--search-*` flags).
     fn fusion(_cfg: &mut Self::Cfg) -> Option<&mut FusionConfig> {
@@ -124,7 +125,6 @@ fn preset_of<C>(name: &str, tiny: fn() -> C, paper: fn() -> C) -> Result<C> {
 
 impl Zoo for GarmentTracking {
     type Cfg = Config;
-    const NAME: &'static str = "garmenttracking";
     fn preset(name: &str) -> Result<Config> {
         preset_of(name, Config::tiny, Config::paper)
     }
@@ -138,7 +138,6 @@ impl Zoo for GarmentTracking {
 
 impl Zoo for GaptDar {
     type Cfg = gaptdar::models::gaptdar::Config;
-    const NAME: &'static str = "gaptdar";
     fn preset(name: &str) -> Result<Self::Cfg> {
         preset_of(name, Self::Cfg::tiny, Self::Cfg::paper)
     }
@@ -152,7 +151,6 @@ impl Zoo for GaptDar {
 
 impl Zoo for GarmentNets {
     type Cfg = gaptdar::models::garmentnets::Config;
-    const NAME: &'static str = "garmentnets";
     fn preset(name: &str) -> Result<Self::Cfg> {
         preset_of(name, Self::Cfg::tiny, Self::Cfg::paper)
     }
@@ -198,8 +196,19 @@ fn run<M: Zoo>(args: Args) -> Result<()> {
         Some(p) => {
             let text =
                 std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-            let cfg: M::Cfg = serde_json::from_str(&text)
-                .with_context(|| format!("{} is not a {} config", p.display(), M::NAME))?;
+            let value: serde_json::Value = serde_json::from_str(&text)
+                .with_context(|| format!("{} is not JSON", p.display()))?;
+            let training = p.with_file_name("training.json");
+            let training = if p.file_name() == Some(std::ffi::OsStr::new("config.json"))
+                && training.is_file()
+            {
+                Some(serde_json::from_str(&std::fs::read_to_string(&training)?)?)
+            } else {
+                None
+            };
+            let cfg: M::Cfg =
+                gaptdar::hub::parse_config(value, training, &serde_json::Value::Null, p)
+                    .with_context(|| format!("{} is not a {} config", p.display(), M::NAME))?;
             (cfg, format!("custom ({})", p.display()))
         }
         None => (M::preset(&args.preset)?, args.preset.clone()),
@@ -234,9 +243,10 @@ fn run<M: Zoo>(args: Args) -> Result<()> {
     let mut model = M::build(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &device))?;
     if let Some(r) = &args.resume {
         let ck = gaptdar::hub::resolve(r)?;
-        let stored: M::Cfg = ck.config(M::NAME)?;
-        if stored != cfg {
-            bail!("--resume {r}: its config differs from preset {preset}");
+        let stored: M::Cfg = ck.config()?;
+        // Only the architecture must agree: inference options and training settings may differ.
+        if gaptdar::hub::architecture_json(&stored)? != gaptdar::hub::architecture_json(&cfg)? {
+            bail!("--resume {r}: its architecture differs from preset {preset}");
         }
         ck.load_weights(&varmap)?;
         eprintln!("resumed from {}", ck.dir.display());

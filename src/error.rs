@@ -75,6 +75,15 @@ pub enum Error {
     #[error("corrupt safetensors file {path}: {reason}")]
     CorruptWeights { path: PathBuf, reason: String },
     /// A model config that does not match its weights or is malformed.
+    /// A checkpoint download (feature `hub-download`) failed; `reason` is the hub client's error.
+    #[error("download of {repo} failed: {reason}")]
+    Download {
+        /// `org/name@revision`.
+        repo: String,
+        /// The client's error.
+        reason: String,
+    },
+
     #[error("config error: {0}")]
     Config(String),
     /// An error from candle.

@@ -15,7 +15,7 @@
 //! use candle_nn::VarMap;
 //! let ckpt = gaptdar::hub::resolve("garmenttracking-shirt")?;
 //! let varmap = VarMap::new();
-//! // ... build the model from ckpt.config_json()? on a VarBuilder over `varmap` ...
+//! // ... build the model from ckpt.config::<C>()? on a VarBuilder over `varmap` ...
 //! ckpt.load_weights(&varmap)?; // names the missing, unexpected and mis-shaped tensors if they disagree
 //! # Ok::<(), gaptdar::Error>(())
 //! ```
@@ -63,35 +63,129 @@ impl Checkpoint {
             .ok_or_else(|| Error::Config(format!("{}: no \"model\" field", path.display())))
     }
 
-    /// Parses `config.json`, checking that its `"model"` field names `model` (so a GaPT-DAR checkpoint handed
-    /// to GarmentTracking is a clear error rather than a shape mismatch).
-    pub fn config<T: serde::de::DeserializeOwned>(&self, model: &str) -> Result<T> {
+    /// `training.json`: the training settings of the run that wrote the checkpoint (absent in older ones).
+    pub fn training_path(&self) -> PathBuf {
+        self.dir.join("training.json")
+    }
+
+    /// Parses `config.json` (and `training.json` where present) into `C`, checking that its `"model"` field
+    /// names `C::MODEL` (so a GaPT-DAR checkpoint handed to GarmentTracking is a clear error rather than a shape
+    /// mismatch). Older, flat files load too ([`parse_config`]).
+    pub fn config<C: ModelConfig>(&self) -> Result<C> {
+        self.config_with(&serde_json::Value::Null)
+    }
+
+    /// [`Checkpoint::config`] with inference options overridden: `inference` is a JSON object whose keys replace
+    /// those of the checkpoint's `"inference"` section (`Null` = none).
+    pub fn config_with<C: ModelConfig>(&self, inference: &serde_json::Value) -> Result<C> {
         let path = self.config_path();
-        let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
-        let value: serde_json::Value = serde_json::from_str(&text)
-            .map_err(|e| Error::Config(format!("{}: not JSON: {e}", path.display())))?;
-        match value.get("model").and_then(|m| m.as_str()) {
-            Some(m) if m == model => {}
-            Some(m) => {
-                return Err(Error::Config(format!(
-                    "{}: a {m:?} checkpoint, not {model:?}",
-                    path.display()
-                )))
-            }
-            None => {
-                return Err(Error::Config(format!(
-                    "{}: no \"model\" field",
-                    path.display()
-                )))
-            }
-        }
-        serde_json::from_value(value).map_err(|e| Error::Config(format!("{}: {e}", path.display())))
+        let value = read_json(&path)?;
+        let tpath = self.training_path();
+        let training = if tpath.is_file() {
+            Some(read_json(&tpath)?)
+        } else {
+            None
+        };
+        parse_config(value, training, inference, &path)
     }
 
     /// Checks `model.safetensors` against the variables of `varmap` (built from the config), then loads them.
     pub fn load_weights(&self, varmap: &VarMap) -> Result<()> {
         load_weights(varmap, &self.weights_path())
     }
+}
+
+fn read_json(path: &Path) -> Result<serde_json::Value> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    serde_json::from_str(&text)
+        .map_err(|e| Error::Config(format!("{}: not JSON: {e}", path.display())))
+}
+
+/// A model's configuration as its checkpoint stores it, in three parts by purpose:
+/// - the **architecture** — everything that determines the weights and what the network computes with them — at
+///   the top level of `config.json`; checked on load (the weights must match) and on `train --resume`;
+/// - the **inference options** (how tracking decodes, ablation switches) under `"inference"` in `config.json`:
+///   the checkpoint's defaults, overridable per run ([`Checkpoint::config_with`]);
+/// - the **training settings** (loss weights, target sampling) in `training.json` beside it, never in
+///   `config.json`.
+///
+/// Older checkpoints kept all three flat at the top level of `config.json`; [`parse_config`] moves the keys
+/// listed here to where they live now, so they load unchanged.
+pub trait ModelConfig: serde::Serialize + serde::de::DeserializeOwned + Clone {
+    /// The `"model"` field of `config.json`.
+    const MODEL: &'static str;
+    /// Top-level keys of older `config.json` files that are inference options now.
+    const LEGACY_INFERENCE_KEYS: &'static [&'static str];
+    /// Top-level keys of older `config.json` files that are training settings now.
+    const LEGACY_TRAINING_KEYS: &'static [&'static str];
+    /// The training settings, as written to `training.json`.
+    fn training_json(&self) -> Result<serde_json::Value>;
+}
+
+/// The architecture part of a config: its JSON without the inference options (the training settings are never
+/// serialised into it). Two configs with equal architecture load each other's weights.
+pub fn architecture_json<C: ModelConfig>(config: &C) -> Result<serde_json::Value> {
+    let mut v = serde_json::to_value(config)?;
+    if let Some(o) = v.as_object_mut() {
+        o.remove("inference");
+        o.remove("training");
+    }
+    Ok(v)
+}
+
+/// Parses a config from the JSON of `config.json` (`path` names it in errors), the JSON of `training.json` if
+/// any, and inference overrides (an object, or `Null`). Moves the legacy flat keys of
+/// [`ModelConfig::LEGACY_INFERENCE_KEYS`] / [`ModelConfig::LEGACY_TRAINING_KEYS`] under `"inference"` /
+/// `"training"`; `training.json` wins over legacy keys, overrides over the file's inference options.
+pub fn parse_config<C: ModelConfig>(
+    mut value: serde_json::Value,
+    training: Option<serde_json::Value>,
+    inference: &serde_json::Value,
+    path: &Path,
+) -> Result<C> {
+    use serde_json::{Map, Value};
+    let bad = |m: String| Error::Config(format!("{}: {m}", path.display()));
+    let obj = value
+        .as_object_mut()
+        .ok_or_else(|| bad("not a JSON object".into()))?;
+    match obj.get("model").and_then(Value::as_str) {
+        Some(m) if m == C::MODEL => {}
+        Some(m) => return Err(bad(format!("a {m:?} checkpoint, not {:?}", C::MODEL))),
+        None => return Err(bad("no \"model\" field".into())),
+    }
+    let mut section = |name: &str, legacy: &[&str]| -> Result<Map<String, Value>> {
+        let mut s = match obj.remove(name) {
+            None => Map::new(),
+            Some(Value::Object(m)) => m,
+            Some(other) => return Err(bad(format!("\"{name}\" must be an object, got {other}"))),
+        };
+        for k in legacy {
+            if let Some(v) = obj.remove(*k) {
+                s.entry(k.to_string()).or_insert(v);
+            }
+        }
+        Ok(s)
+    };
+    let mut inf = section("inference", C::LEGACY_INFERENCE_KEYS)?;
+    let mut tr = section("training", C::LEGACY_TRAINING_KEYS)?;
+    if let Some(t) = training {
+        let Value::Object(t) = t else {
+            return Err(bad("training.json must hold a JSON object".into()));
+        };
+        tr.extend(t);
+    }
+    match inference {
+        Value::Null => {}
+        Value::Object(o) => inf.extend(o.clone()),
+        other => {
+            return Err(bad(format!(
+                "inference overrides must be an object, got {other}"
+            )))
+        }
+    }
+    obj.insert("inference".into(), Value::Object(inf));
+    obj.insert("training".into(), Value::Object(tr));
+    serde_json::from_value(value).map_err(|e| bad(e.to_string()))
 }
 
 /// The tensor names and shapes stored in a safetensors file.
@@ -162,18 +256,14 @@ pub fn load_weights(varmap: &VarMap, path: &Path) -> Result<()> {
 }
 
 /// Builds a model from a checkpoint by name or path ([`resolve`]): parses its config (checking the `"model"`
-/// field names `model`), builds the network with `build` on fresh variables, then loads and checks the weights.
-pub fn load_model<C, M>(
+/// field names `C::MODEL`), builds the network with `build` on fresh variables, then loads and checks the weights.
+pub fn load_model<C: ModelConfig, M>(
     name: &str,
-    model: &str,
     device: &candle_core::Device,
     build: impl FnOnce(&C, candle_nn::VarBuilder) -> Result<M>,
-) -> Result<M>
-where
-    C: serde::de::DeserializeOwned,
-{
+) -> Result<M> {
     let ckpt = resolve(name)?;
-    let cfg: C = ckpt.config(model)?;
+    let cfg: C = ckpt.config()?;
     let varmap = VarMap::new();
     let built = build(
         &cfg,
@@ -183,10 +273,11 @@ where
     Ok(built)
 }
 
-/// Writes a checkpoint folder: `config.json` (pretty), `model.safetensors` (every variable), `README.md`.
-pub fn save(
+/// Writes a checkpoint folder: `config.json` (architecture and inference options, pretty), `training.json` (the
+/// training settings), `model.safetensors` (every variable), `README.md`.
+pub fn save<C: ModelConfig>(
     dir: &Path,
-    config: &impl serde::Serialize,
+    config: &C,
     varmap: &VarMap,
     model_card: &str,
 ) -> Result<Checkpoint> {
@@ -194,6 +285,12 @@ pub fn save(
     let c = dir.join("config.json");
     std::fs::write(&c, serde_json::to_string_pretty(config)? + "\n")
         .map_err(|e| Error::io(&c, e))?;
+    let t = dir.join("training.json");
+    std::fs::write(
+        &t,
+        serde_json::to_string_pretty(&config.training_json()?)? + "\n",
+    )
+    .map_err(|e| Error::io(&t, e))?;
     let w = dir.join("model.safetensors");
     varmap.save(&w)?;
     let r = dir.join("README.md");
@@ -298,10 +395,8 @@ pub fn resolve_with(
     }
     #[cfg(feature = "hub-download")]
     {
-        if let Some(dir) = download(&repo_id, revision, cache) {
-            return complete(dir);
-        }
-        searched.push(PathBuf::from(format!("https://huggingface.co/{repo_id}")));
+        // A failed download is the error the user needs (network, auth, missing repo), not "not found".
+        return complete(download(&repo_id, revision, cache)?);
     }
     Err(Error::CheckpointNotFound {
         name: name_or_path.to_string(),
@@ -310,20 +405,29 @@ pub fn resolve_with(
 }
 
 #[cfg(feature = "hub-download")]
-fn download(repo_id: &str, revision: &str, cache: Option<&Path>) -> Option<PathBuf> {
+fn download(repo_id: &str, revision: &str, cache: Option<&Path>) -> Result<PathBuf> {
     use hf_hub::api::sync::ApiBuilder;
+    let fail = |e: &dyn std::fmt::Display| Error::Download {
+        repo: format!("{repo_id}@{revision}"),
+        reason: e.to_string(),
+    };
     let mut b = ApiBuilder::new().with_progress(true);
     if let Some(c) = cache {
         b = b.with_cache_dir(c.to_path_buf());
     }
-    let api = b.build().ok()?;
+    let api = b.build().map_err(|e| fail(&e))?;
     let repo = api.repo(hf_hub::Repo::with_revision(
         repo_id.to_string(),
         hf_hub::RepoType::Model,
         revision.to_string(),
     ));
-    let config = repo.get("config.json").ok()?;
-    repo.get("model.safetensors").ok()?;
+    let config = repo.get("config.json").map_err(|e| fail(&e))?;
+    repo.get("model.safetensors").map_err(|e| fail(&e))?;
+    // Optional files: older checkpoints have no training.json; a missing card does not stop loading.
+    let _ = repo.get("training.json");
     let _ = repo.get("README.md");
-    config.parent().map(Path::to_path_buf)
+    config
+        .parent()
+        .map(Path::to_path_buf)
+        .ok_or_else(|| fail(&"the downloaded config.json has no folder"))
 }

@@ -5,7 +5,7 @@
 //! dataset's zarr layout; sampling and the tracking metrics of GarmentTracking's evaluation.
 //!
 //! Load the bundled checkpoint, build a tracker and step it over a video (any model of the zoo works the same
-//! way through [`track::PoseTracker`]). Here the video is generated; `Dataset::open` reads real VR-Folding too.
+//! way through [`contracts::PoseTracker`]). Here the video is generated; `Dataset::open` reads real VR-Folding too.
 //!
 //! ```
 //! use candle_core::{DType, Device};
@@ -15,7 +15,7 @@
 //! use gaptdar::track::{track_video, TrackOptions};
 //!
 //! let ckpt = gaptdar::hub::resolve("garmenttracking-shirt")?; // a path, checkpoints/, or the HF cache
-//! let cfg: Config = ckpt.config("garmenttracking")?;
+//! let cfg: Config = ckpt.config()?;
 //! let varmap = VarMap::new();
 //! let mut tracker = GarmentTracking::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
 //! ckpt.load_weights(&varmap)?;
@@ -29,12 +29,7 @@
 //! gaptdar::synth::output::write_root(&root, Category::Shirt, &[video])?;
 //! let ds = Dataset::open(&root)?;
 //!
-//! let opts = TrackOptions {
-//!     num_points: cfg.fusion.num_points,
-//!     num_mesh_queries: cfg.fusion.num_mesh_queries,
-//!     voxel_size: cfg.fusion.voxel_size,
-//!     ..TrackOptions::default()
-//! };
+//! let opts = TrackOptions::default().with_sizes(cfg.fusion.pair_sizes());
 //! let run = track_video(&ds, &ds.videos()[0], &mut tracker, &opts)?;
 //! for (frame, record) in run.frames.iter().zip(&run.records) {
 //!     // frame.prediction.nocs: NOCS of the observed points; frame.prediction.mesh_points: the whole garment.
@@ -44,6 +39,7 @@
 //! # Ok::<(), gaptdar::Error>(())
 //! ```
 
+pub mod contracts;
 pub mod data;
 pub mod error;
 pub mod geom;

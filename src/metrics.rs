@@ -17,6 +17,7 @@
 //! assert_eq!(accuracy(&[0.02, 0.03, 0.2, f64::NAN], 0.03), 0.5);
 //! ```
 
+use crate::data::sample::SurfaceSamples;
 use crate::data::Aabb;
 use crate::geom::knn::{dist, NearestNeighbors};
 use crate::{Error, Result};
@@ -215,4 +216,23 @@ impl Report {
     pub fn to_json(&self) -> Result<String> {
         Ok(serde_json::to_string_pretty(self)?)
     }
+}
+
+/// Chamfer distance (metres, symmetric, as D_chamf) between a reconstructed task-space surface (`verts`, `faces`) and the frame's
+/// GT mesh, each sampled at 10 000 area-weighted points (GarmentNets' `chamfer_symmetrical_sim_no_hole`); NaN
+/// for an empty surface.
+pub fn surface_chamfer(
+    verts: &[[f32; 3]],
+    faces: &[[u32; 3]],
+    gt: &crate::data::Mesh,
+    seed: u64,
+) -> Result<f64> {
+    const SAMPLES: usize = 10_000;
+    if faces.is_empty() {
+        return Ok(f64::NAN);
+    }
+    let pred = SurfaceSamples::new(verts, faces, SAMPLES, seed)?.eval(verts);
+    let truth =
+        SurfaceSamples::new(&gt.verts, &gt.faces, SAMPLES, seed.wrapping_add(1))?.eval(&gt.verts);
+    d_chamfer(&pred, &truth)
 }

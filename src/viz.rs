@@ -73,7 +73,7 @@ pub fn frame_panels(frame: &TrackedFrame, cam: &Camera) -> RgbImage {
 
 /// GaPT-DAR's plane view as one panel: observed points (grey), mesh queries before the TPS (light blue) and
 /// after it (coloured by their NOCS), over [−1.1, 1.1]² of the normalised observed plane.
-pub fn plane_panel(view: &crate::track::PlaneView, mesh_nocs: &[[f32; 3]]) -> RgbImage {
+pub fn plane_panel(view: &crate::contracts::PlaneView, mesh_nocs: &[[f32; 3]]) -> RgbImage {
     let mut img = RgbImage::from_pixel(PANEL_W, PANEL_H, Rgb([255, 255, 255]));
     let side = PANEL_W.min(PANEL_H) as f32;
     let (cx, cy) = (PANEL_W as f32 / 2.0, PANEL_H as f32 / 2.0);
@@ -99,9 +99,9 @@ pub fn plane_panel(view: &crate::track::PlaneView, mesh_nocs: &[[f32; 3]]) -> Rg
 /// A reconstructed surface (GarmentNets' marching-cubes mesh, warped to task space) as one panel: rasterised,
 /// coloured by each pixel's interpolated NOCS and shaded by the facing of its triangle (|n·v|), so both the shape
 /// and the canonical coordinates show.
-pub fn surface_panel(surface: &crate::track::Surface, cam: &Camera) -> RgbImage {
+pub fn surface_panel(surface: &crate::contracts::Surface, cam: &Camera) -> RgbImage {
     let mut img = RgbImage::from_pixel(PANEL_W, PANEL_H, Rgb([255, 255, 255]));
-    let m = &surface.mesh;
+    let m = surface;
     if m.faces.is_empty() || surface.nocs.len() != m.verts.len() {
         return img;
     }

@@ -15,7 +15,7 @@ fn track(name: &str) -> Summary {
 }
 
 /// The same, optionally with surface extraction; also returns the last frame's prediction.
-fn track_run(name: &str, surfaces: bool) -> (Summary, gaptdar::track::Prediction) {
+fn track_run(name: &str, surfaces: bool) -> (Summary, gaptdar::contracts::Prediction) {
     let dir = tempfile::tempdir().unwrap();
     let mut g = gaptdar::synth::GenConfig::new(Category::Shirt, Task::Folding);
     g.frames = 16;
@@ -87,12 +87,13 @@ fn garmenttracking_shirt_meets_its_thresholds() {
 #[test]
 fn garmenttracking_shirt_is_the_tiny_preset() {
     // The bundled weights were trained with `Config::tiny()`: changing the preset means retraining (docs/models.md).
-    let text = std::fs::read_to_string(
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("checkpoints/garmenttracking-shirt/config.json"),
-    )
-    .unwrap();
-    let bundled: gaptdar::models::garmenttracking::Config = serde_json::from_str(&text).unwrap();
+    // Its config.json predates the architecture / inference / training split (flat keys, no training.json), so
+    // this also checks that older checkpoints load into the same config.
+    let bundled: gaptdar::models::garmenttracking::Config =
+        gaptdar::hub::resolve("garmenttracking-shirt")
+            .unwrap()
+            .config()
+            .unwrap();
     assert_eq!(bundled, gaptdar::models::garmenttracking::Config::tiny());
 }
 
@@ -111,12 +112,8 @@ fn garmentnets_shirt_meets_its_thresholds_and_draws_its_surface() {
     assert!(c < 3.86, "surface Chamfer {c} cm ≥ 3.86");
     // The last frame's marching-cubes surface exists and draws (the `track` example's fourth panel).
     let surface = last.surface.expect("a surface per frame");
-    assert!(
-        surface.mesh.faces.len() > 100,
-        "{} faces",
-        surface.mesh.faces.len()
-    );
-    let cam = gaptdar::viz::overview_camera(&surface.mesh.verts).unwrap();
+    assert!(surface.faces.len() > 100, "{} faces", surface.faces.len());
+    let cam = gaptdar::viz::overview_camera(&surface.verts).unwrap();
     let img = gaptdar::viz::surface_panel(&surface, &cam);
     let drawn = img.pixels().filter(|p| p.0 != [255, 255, 255]).count();
     assert!(drawn > 200, "{drawn} pixels drawn");

@@ -11,9 +11,10 @@ use gaptdar::geom::gt_plane::{
     gt_plane, heat_targets, hemisphere_directions, offset_targets, projection_coverage,
     surface_centroid, GtPlaneOptions,
 };
-use gaptdar::geom::plane::{in_plane_basis, orient_up, BatchPlanes, Plane};
+use gaptdar::geom::plane::{in_plane_basis, orient_up, Plane};
 use gaptdar::geom::prealign::PreAlignment;
 use gaptdar::geom::TriMesh;
+use gaptdar::models::gaptdar::planes::BatchPlanes;
 use nn_common::{flat, grad_check, rand_t, rand_vec, rng, var};
 
 fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {

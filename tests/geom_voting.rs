@@ -5,7 +5,7 @@ mod nn_common;
 
 use candle_core::{DType, Device, Tensor};
 use gaptdar::geom::gt_plane::{heat_targets, offset_targets};
-use gaptdar::geom::voting::{vote_losses, vote_plane, VoteHeads, VoteTargets};
+use gaptdar::models::gaptdar::voting::{vote_losses, vote_plane, VoteHeads, VoteTargets};
 use nn_common::{flat, grad_check, rand_t, rng, var};
 
 fn t3(v: &[Vec<[f64; 3]>]) -> Tensor {

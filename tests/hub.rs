@@ -2,14 +2,46 @@
 
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use gaptdar::hub::{resolve_with, save, Checkpoint};
+use gaptdar::hub::{architecture_json, resolve_with, save, Checkpoint, ModelConfig};
 use gaptdar::Error;
 use std::path::Path;
 
-#[derive(serde::Serialize, serde::Deserialize, PartialEq, Debug)]
+#[derive(serde::Serialize, serde::Deserialize, PartialEq, Debug, Clone, Default)]
+struct TinyInference {
+    window: usize,
+}
+
+#[derive(serde::Serialize, serde::Deserialize, PartialEq, Debug, Clone, Default)]
+struct TinyTraining {
+    weight: f64,
+}
+
+#[derive(serde::Serialize, serde::Deserialize, PartialEq, Debug, Clone)]
 struct TinyConfig {
     model: String,
     hidden: usize,
+    #[serde(default)]
+    inference: TinyInference,
+    #[serde(default, skip_serializing)]
+    training: TinyTraining,
+}
+
+impl ModelConfig for TinyConfig {
+    const MODEL: &'static str = "tiny";
+    const LEGACY_INFERENCE_KEYS: &'static [&'static str] = &["window"];
+    const LEGACY_TRAINING_KEYS: &'static [&'static str] = &["weight"];
+    fn training_json(&self) -> gaptdar::Result<serde_json::Value> {
+        Ok(serde_json::to_value(&self.training)?)
+    }
+}
+
+fn tiny(hidden: usize) -> TinyConfig {
+    TinyConfig {
+        model: "tiny".into(),
+        hidden,
+        inference: TinyInference { window: 2 },
+        training: TinyTraining { weight: 0.5 },
+    }
 }
 
 fn build(cfg: &TinyConfig) -> (VarMap, impl Module) {
@@ -21,10 +53,7 @@ fn build(cfg: &TinyConfig) -> (VarMap, impl Module) {
 }
 
 fn write_ckpt(dir: &Path, hidden: usize) -> TinyConfig {
-    let cfg = TinyConfig {
-        model: "tiny".into(),
-        hidden,
-    };
+    let cfg = tiny(hidden);
     let (vm, _) = build(&cfg);
     save(dir, &cfg, &vm, "---\nlibrary_name: gaptdar\n---\n# tiny\n").unwrap();
     cfg
@@ -33,10 +62,7 @@ fn write_ckpt(dir: &Path, hidden: usize) -> TinyConfig {
 #[test]
 fn save_then_load_gives_identical_outputs() {
     let dir = tempfile::tempdir().unwrap();
-    let cfg = TinyConfig {
-        model: "tiny".into(),
-        hidden: 8,
-    };
+    let cfg = tiny(8);
     let (vm, model) = build(&cfg);
     let x = Tensor::arange(0f32, 12., &Device::Cpu)
         .unwrap()
@@ -44,7 +70,7 @@ fn save_then_load_gives_identical_outputs() {
         .unwrap();
     let y = model.forward(&x).unwrap();
     let ck = save(&dir.path().join("c"), &cfg, &vm, "card").unwrap();
-    let cfg2: TinyConfig = ck.config("tiny").unwrap();
+    let cfg2: TinyConfig = ck.config().unwrap();
     assert_eq!(cfg2, cfg);
     let (vm2, model2) = build(&cfg2);
     ck.load_weights(&vm2).unwrap();
@@ -65,10 +91,7 @@ fn mismatches_are_listed() {
     let dir = tempfile::tempdir().unwrap();
     write_ckpt(dir.path(), 8);
     // Config says 16 hidden units: enc.weight, enc.bias, head.weight are mis-shaped.
-    let (vm, _) = build(&TinyConfig {
-        model: "tiny".into(),
-        hidden: 16,
-    });
+    let (vm, _) = build(&tiny(16));
     let ck = Checkpoint {
         dir: dir.path().to_path_buf(),
     };
@@ -122,15 +145,12 @@ fn corrupt_and_wrong_model_are_typed() {
         dir: dir.path().to_path_buf(),
     };
     assert!(
-        matches!(ck.config::<TinyConfig>("gaptdar"), Err(Error::Config(m)) if m.contains("\"tiny\" checkpoint"))
+        matches!(ck.config::<gaptdar::models::gaptdar::Config>(), Err(Error::Config(m)) if m.contains("\"tiny\" checkpoint"))
     );
     let w = ck.weights_path();
     let bytes = std::fs::read(&w).unwrap();
     std::fs::write(&w, &bytes[..bytes.len() / 2]).unwrap();
-    let (vm, _) = build(&TinyConfig {
-        model: "tiny".into(),
-        hidden: 8,
-    });
+    let (vm, _) = build(&tiny(8));
     assert!(matches!(
         ck.load_weights(&vm),
         Err(Error::CorruptWeights { .. })
@@ -193,6 +213,70 @@ fn resolution_order_and_cache_layout() {
                 ..
             }
         ),
+        "{e}"
+    );
+}
+
+#[test]
+fn config_json_holds_architecture_and_inference_training_json_the_rest() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = write_ckpt(dir.path(), 8);
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("config.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        config,
+        serde_json::json!({"model": "tiny", "hidden": 8, "inference": {"window": 2}})
+    );
+    let training: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("training.json")).unwrap())
+            .unwrap();
+    assert_eq!(training, serde_json::json!({"weight": 0.5}));
+    let ck = Checkpoint {
+        dir: dir.path().to_path_buf(),
+    };
+    assert_eq!(ck.config::<TinyConfig>().unwrap(), cfg);
+    // Inference options are overridable per run; the architecture is what --resume compares.
+    let over: TinyConfig = ck.config_with(&serde_json::json!({"window": 7})).unwrap();
+    assert_eq!(over.inference.window, 7);
+    assert_eq!(over.training, cfg.training);
+    assert_eq!(
+        architecture_json(&over).unwrap(),
+        architecture_json(&cfg).unwrap()
+    );
+    assert_ne!(
+        architecture_json(&tiny(9)).unwrap(),
+        architecture_json(&cfg).unwrap()
+    );
+}
+
+#[test]
+fn older_flat_config_json_loads() {
+    // Before the split, every field sat at the top level of config.json and there was no training.json.
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = write_ckpt(dir.path(), 8);
+    std::fs::remove_file(dir.path().join("training.json")).unwrap();
+    std::fs::write(
+        dir.path().join("config.json"),
+        r#"{"model": "tiny", "hidden": 8, "window": 2, "weight": 0.5}"#,
+    )
+    .unwrap();
+    let ck = Checkpoint {
+        dir: dir.path().to_path_buf(),
+    };
+    assert_eq!(ck.config::<TinyConfig>().unwrap(), cfg);
+    // A training.json beside it wins over the legacy keys.
+    std::fs::write(dir.path().join("training.json"), r#"{"weight": 3.0}"#).unwrap();
+    assert_eq!(ck.config::<TinyConfig>().unwrap().training.weight, 3.0);
+    // A section of the wrong kind is a typed error naming the file.
+    std::fs::write(
+        dir.path().join("config.json"),
+        r#"{"model": "tiny", "hidden": 8, "inference": 3}"#,
+    )
+    .unwrap();
+    let e = ck.config::<TinyConfig>().unwrap_err();
+    assert!(
+        matches!(&e, Error::Config(m) if m.contains("config.json") && m.contains("\"inference\" must be an object")),
         "{e}"
     );
 }

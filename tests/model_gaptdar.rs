@@ -3,10 +3,12 @@
 
 use candle_core::{DType, Device};
 use candle_nn::{Optimizer, VarBuilder, VarMap};
+use gaptdar::contracts::PoseTracker;
+use gaptdar::contracts::{PairBatch, Trainable};
 use gaptdar::data::Dataset;
 use gaptdar::models::gaptdar::{Config, Deformation, GaptDar, Projection};
-use gaptdar::track::{track_video, PoseTracker, TrackOptions};
-use gaptdar::train::{pair_batch, Augment, PairBatch, Trainable};
+use gaptdar::track::{track_video, TrackOptions};
+use gaptdar::train::{pair_batch, Augment};
 use std::path::PathBuf;
 
 fn fixture() -> Dataset {
@@ -21,8 +23,8 @@ fn test_config() -> Config {
     let mut c = Config::tiny();
     c.fusion.num_points = 256;
     c.fusion.num_mesh_queries = 256;
-    c.gt_plane_candidates = 64;
-    c.gt_plane_resolution = 32;
+    c.training.gt_plane_candidates = 64;
+    c.training.gt_plane_resolution = 32;
     c
 }
 
@@ -37,7 +39,7 @@ fn overfits_one_pair_and_round_trips_through_a_checkpoint() {
     let ds = fixture();
     // The model's own loss (without the auxiliary direct3d head, which only serves the ablation).
     let mut cfg = test_config();
-    cfg.aux_direct_head = false;
+    cfg.training.aux_direct_head = false;
     let (model, vm) = model(&cfg);
     let batch = pair_batch(&ds, 1, model.pair_sizes(), 5, Augment::RELEASED).unwrap();
     let mut opt = candle_nn::AdamW::new(
@@ -85,7 +87,7 @@ fn overfits_one_pair_and_round_trips_through_a_checkpoint() {
     assert_eq!(a.records, b.records, "save → load changes the outputs");
     // A GarmentTracking checkpoint is refused by name.
     assert!(ck
-        .config::<gaptdar::models::garmenttracking::Config>("garmenttracking")
+        .config::<gaptdar::models::garmenttracking::Config>()
         .is_err());
 }
 
@@ -111,9 +113,9 @@ fn every_ablation_tracks_and_bad_batches_are_typed_errors() {
         );
         assert_eq!(m.name(), "gaptdar");
     }
-    // A batch without frame meshes (built by hand) cannot be trained on: the GT planes need them.
+    // A batch without GT plane targets (built by hand) cannot be trained on.
     let mut b = pair_batch(&ds, 1, base.pair_sizes(), 1, Augment::NONE).unwrap();
-    b.meshes2.clear();
+    b.gt_planes.clear();
     let e = base.forward_train(&b).unwrap_err();
     assert!(e.to_string().contains("pair_batch"), "{e}");
     // NaN input is refused before the network runs.

@@ -3,10 +3,12 @@
 
 use candle_core::{DType, Device};
 use candle_nn::{Optimizer, VarBuilder, VarMap};
+use gaptdar::contracts::PoseTracker;
+use gaptdar::contracts::Trainable;
 use gaptdar::data::{Dataset, WindingVolume};
 use gaptdar::models::garmentnets::{Config, GarmentNets, Stage};
-use gaptdar::track::{track_video, PoseTracker, TrackOptions};
-use gaptdar::train::{pair_batch, Augment, Trainable};
+use gaptdar::track::{track_video, TrackOptions};
+use gaptdar::train::{pair_batch, Augment};
 use std::path::PathBuf;
 
 fn fixture_root() -> PathBuf {
@@ -22,8 +24,8 @@ fn test_config() -> Config {
     let mut c = Config::tiny();
     c.num_points = 256;
     c.num_mesh_queries = 256;
-    c.volume_queries.count = 256;
-    c.surface_resolution = 24;
+    c.training.volume_queries.count = 256;
+    c.inference.surface_resolution = 24;
     c
 }
 
@@ -36,7 +38,7 @@ fn model(cfg: &Config) -> (GarmentNets, VarMap) {
 fn fit(
     model: &GarmentNets,
     vm: &VarMap,
-    batch: &gaptdar::train::PairBatch,
+    batch: &gaptdar::contracts::PairBatch,
     steps: usize,
 ) -> (f32, f32) {
     let mut opt = candle_nn::AdamW::new(
@@ -81,7 +83,10 @@ fn both_stages_overfit_one_frame_and_stage_two_leaves_stage_one_alone() {
     // Stage 2: winding number + warp, stage 1 frozen.
     model.set_stage(Stage::Volume);
     let batch = pair_batch(&ds, 1, model.pair_sizes(), 5, Augment::RELEASED).unwrap();
-    assert_eq!(batch.volume_queries.len(), cfg.volume_queries.count);
+    assert_eq!(
+        batch.volume_queries.len(),
+        cfg.training.volume_queries.count
+    );
     let logits = |m: &GarmentNets| {
         m.canonical(&batch.pos2, &batch.rgb2, 1, false)
             .unwrap()
@@ -128,7 +133,7 @@ fn both_stages_overfit_one_frame_and_stage_two_leaves_stage_one_alone() {
 fn winding_targets_come_from_the_stored_volume() {
     let ds = fixture();
     let mut cfg = test_config();
-    cfg.volume_queries.near_surface_fraction = 0.5;
+    cfg.training.volume_queries.near_surface_fraction = 0.5;
     let (mut model, _) = model(&cfg);
     model.set_stage(Stage::Volume);
     let batch = pair_batch(&ds, 1, model.pair_sizes(), 3, Augment::NONE).unwrap();

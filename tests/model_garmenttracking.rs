@@ -3,10 +3,13 @@
 
 use candle_core::{DType, Device};
 use candle_nn::{Optimizer, VarBuilder, VarMap};
+use gaptdar::contracts::PoseTracker;
+use gaptdar::data::sample::sample_frame;
 use gaptdar::data::sample::SurfaceSamples;
 use gaptdar::data::Dataset;
-use gaptdar::models::garmenttracking::{Batch, Config, GarmentTracking, NocsHead};
-use gaptdar::track::{sample_frame, track_video, PoseTracker, TrackOptions};
+use gaptdar::models::fusion::{Batch, NocsDecoding, NocsHead};
+use gaptdar::models::garmenttracking::{Config, GarmentTracking};
+use gaptdar::track::{track_video, TrackOptions};
 use std::path::PathBuf;
 
 fn fixture() -> Dataset {
@@ -85,7 +88,7 @@ fn overfits_one_pair_and_round_trips_through_a_checkpoint() {
     // Save → load → identical inference.
     let dir = tempfile::tempdir().unwrap();
     let ck = gaptdar::hub::save(dir.path(), &cfg, &vm, "card").unwrap();
-    let cfg2: Config = ck.config("garmenttracking").unwrap();
+    let cfg2: Config = ck.config().unwrap();
     assert_eq!(cfg2, cfg);
     let vm2 = VarMap::new();
     let model2 = GarmentTracking::new(
@@ -249,7 +252,8 @@ fn zero_vars(vm: &VarMap, prefix: &str) -> usize {
 
 #[test]
 fn logit_prior_peaks_at_the_bin_of_the_previous_nocs() {
-    use gaptdar::models::garmenttracking::{nocs_bin, nocs_log_prior};
+    use gaptdar::models::fusion::nocs_log_prior;
+    use gaptdar::nn::bins::nocs_bin;
     let bins = 64;
     let nocs: Vec<[f32; 3]> = (0..200)
         .map(|i| {
@@ -327,7 +331,7 @@ fn logit_prior_peaks_at_the_bin_of_the_previous_nocs() {
 
 #[test]
 fn with_a_zero_head_the_logit_prior_carries_the_nearest_previous_nocs() {
-    use gaptdar::models::garmenttracking::{decode_bins, nocs_bin, to_rows};
+    use gaptdar::nn::bins::{decode_bins, nocs_bin, to_rows};
     let ds = fixture();
     let cfg = test_config();
     assert!(cfg.fusion.nocs_logit_prior > 0.0);
@@ -441,7 +445,7 @@ fn with_a_zero_decoder_the_warp_field_places_queries_at_the_base() {
     let warped = m
         .warp(&out.features, &b.gt_nocs2, &b.pos2, &b.gt_mesh_nocs, false)
         .unwrap();
-    let got = gaptdar::models::garmenttracking::to_rows(&warped).unwrap();
+    let got = gaptdar::nn::bins::to_rows(&warped).unwrap();
     let (want, _) = nocs_kernel_base(
         &b.gt_nocs2,
         &b.pos2,
@@ -466,18 +470,16 @@ fn new_options_default_off_in_old_configs_and_are_checked() {
         "nocs_prior_floor",
         "warp_base_knn",
         "warp_base_sigma",
-        "soft_decode_window",
-        "tracked_nocs_head",
-        "report_decode_window",
+        "inference",
     ] {
         assert!(v.as_object_mut().unwrap().remove(k).is_some(), "{k}");
     }
     let old: Config = serde_json::from_value(v).unwrap();
     assert_eq!(old.fusion.nocs_logit_prior, 0.0);
     assert_eq!(old.fusion.nocs_prior_floor, 0.0);
-    assert_eq!(old.fusion.soft_decode_window, 0);
-    assert_eq!(old.fusion.tracked_nocs_head, NocsHead::Refined);
-    assert_eq!(old.fusion.report_decode_window, None);
+    assert_eq!(old.inference.decoding.soft_decode_window, 0);
+    assert_eq!(old.inference.decoding.tracked_nocs_head, NocsHead::Refined);
+    assert_eq!(old.inference.decoding.report_decode_window, None);
     assert_eq!(old.warp_base_knn, 0);
     assert_eq!(Config::paper().warp_base_knn, 0);
     assert_eq!(Config::paper().fusion.nocs_logit_prior, 0.0);
@@ -499,12 +501,12 @@ fn new_options_default_off_in_old_configs_and_are_checked() {
         );
     }
     let mut bad = test_config();
-    bad.fusion.soft_decode_window = bad.fusion.nocs_bins;
+    bad.inference.decoding.soft_decode_window = bad.fusion.nocs_bins;
     assert!(
         matches!(build(&bad), Err(gaptdar::Error::Config(m)) if m.contains("soft_decode_window"))
     );
     let mut bad = test_config();
-    bad.fusion.report_decode_window = Some(bad.fusion.nocs_bins);
+    bad.inference.decoding.report_decode_window = Some(bad.fusion.nocs_bins);
     assert!(
         matches!(build(&bad), Err(gaptdar::Error::Config(m)) if m.contains("report_decode_window"))
     );
@@ -527,7 +529,7 @@ fn soft_decoding_matches_a_naive_windowed_mean() {
     }
     let logits =
         candle_core::Tensor::from_vec(data.clone(), (b, n, bins, 3), &Device::Cpu).unwrap();
-    let argmax = gaptdar::models::garmenttracking::to_rows(&decode_bins(&logits).unwrap()).unwrap();
+    let argmax = gaptdar::nn::bins::to_rows(&decode_bins(&logits).unwrap()).unwrap();
     for w in [0usize, 1, 3, 63] {
         let got = decode_bins_soft(&logits, w).unwrap();
         assert_eq!(got.len(), b * n);
@@ -563,7 +565,7 @@ fn soft_decoding_matches_a_naive_windowed_mean() {
 
 #[test]
 fn tracked_nocs_heads_decode_their_logits_and_the_ensemble_the_geometric_mean() {
-    use gaptdar::models::garmenttracking::{FusionConfig, Output};
+    use gaptdar::models::fusion::Output;
     let (n, bins) = (7usize, 64usize);
     // Two heads with peaks a few bins apart, so the ensemble differs from both.
     let head = |shift: usize, seed: f32| -> Vec<f32> {
@@ -624,8 +626,10 @@ fn tracked_nocs_heads_decode_their_logits_and_the_ensemble_the_geometric_mean() 
     // A head's weight of bin j for point p, axis a.
     type BinWeight<'a> = Box<dyn Fn(usize, usize, usize) -> f64 + 'a>;
     for w in [1usize, 2] {
-        let mut cfg = FusionConfig::tiny();
-        cfg.soft_decode_window = w;
+        let mut cfg = NocsDecoding {
+            soft_decode_window: w,
+            ..NocsDecoding::default()
+        };
         let cases: [(NocsHead, BinWeight); 3] = [
             (
                 NocsHead::Refined,
@@ -666,6 +670,5 @@ fn tracked_nocs_heads_decode_their_logits_and_the_ensemble_the_geometric_mean() 
         assert_eq!(carried.as_ref(), Some(&tracked));
         assert_close(&reported, &naive(cases[2].1.as_ref(), 63), "report 63,");
         assert_ne!(reported, tracked);
-        cfg.report_decode_window = None;
     }
 }

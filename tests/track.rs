@@ -1,6 +1,9 @@
 //! The tracking loop's protocol: which frames, what the tracker sees, what is carried, how it is scored.
 
+use gaptdar::contracts::{Observation, PoseTracker, Prediction};
+use gaptdar::data::sample::sample_frame;
 use gaptdar::data::{Dataset, Writer};
+use gaptdar::models::NearestNeighborTracker;
 use gaptdar::track::*;
 use gaptdar::Error;
 use std::path::PathBuf;

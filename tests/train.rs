@@ -2,6 +2,7 @@
 
 use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
+use gaptdar::contracts::PairSizes;
 use gaptdar::data::Dataset;
 use gaptdar::models::garmenttracking::{Config, GarmentTracking};
 use gaptdar::train::*;
@@ -21,6 +22,7 @@ const SIZES: PairSizes = PairSizes {
     num_mesh_queries: 100,
     voxel_size: 0.005,
     volume: None,
+    planes: None,
 };
 
 #[test]
@@ -81,7 +83,7 @@ fn nocs_noise_scales_the_perturbation_and_zero_keeps_the_rotation_only() {
     assert_eq!(clean.mesh_nocs, plain.mesh_nocs);
     assert_eq!(clean.pos2, released.pos2);
     // A quarter of the ranges: the largest change of a previous NOCS is smaller, and nonzero.
-    let shift = |b: &gaptdar::train::PairBatch| {
+    let shift = |b: &gaptdar::contracts::PairBatch| {
         b.nocs1
             .iter()
             .zip(&plain.nocs1)

@@ -14,6 +14,8 @@
 //! assert_eq!(s.eval(&verts).len(), 100);
 //! ```
 
+use crate::data::Frame;
+use crate::geom::knn::check_points;
 use crate::{Error, Result};
 use rand::seq::index;
 use rand::{Rng, SeedableRng};
@@ -152,14 +154,7 @@ impl SurfaceSamples {
     }
 }
 
-/// Rotates points by `angle` radians about the +Y (up) axis through the origin.
-pub fn rotate_y(points: &[[f32; 3]], angle: f32) -> Vec<[f32; 3]> {
-    let (s, c) = angle.sin_cos();
-    points
-        .iter()
-        .map(|p| [c * p[0] + s * p[2], p[1], -s * p[0] + c * p[2]])
-        .collect()
-}
+pub use crate::geom::rotate_y;
 
 /// The first-frame noise of the robustness study (GaPT-DAR Table 3, following GarmentTracking's
 /// `predict_tracking_noise.yaml`). Point NOCS: `y' = (y − 0.5)⊙s + 0.5 + o + n` with one `s ~ U(a,b)³`, one
@@ -258,4 +253,55 @@ pub fn keep_frames(n: usize, ratio: f64, seed: u64) -> Result<Vec<usize>> {
     mid.push(n - 1);
     mid.sort_unstable();
     Ok(mid)
+}
+
+/// One frame's model input: sampled garment points with colours and their GT NOCS.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SampledFrame {
+    /// The frame's sample key.
+    pub key: String,
+    /// Task-space points, metres.
+    pub points: Vec<[f32; 3]>,
+    /// Their colours in \[0,1\].
+    pub rgb: Vec<[f32; 3]>,
+    /// Their GT NOCS.
+    pub gt_nocs: Vec<[f32; 3]>,
+}
+
+/// GarmentTracking's per-frame input pipeline: garment points (cls 0) → `presample` of them at random → one
+/// per `voxel` cell → `count` at random (seeded). Where fewer than `count` cells are occupied, points repeat
+/// (GarmentTracking asserts instead; small synthetic frames need the padding).
+pub fn sample_frame(
+    frame: &Frame,
+    presample: usize,
+    voxel: f32,
+    count: usize,
+    seed: u64,
+) -> Result<SampledFrame> {
+    let fg = frame.foreground();
+    if fg.is_empty() {
+        return Err(Error::invalid(format!(
+            "frame {}: no garment points (cls 0)",
+            frame.key
+        )));
+    }
+    let all: Vec<[f32; 3]> = fg.iter().map(|&i| frame.points[i]).collect();
+    check_points(&all, &format!("frame {} points", frame.key))?;
+    let pre: Vec<usize> = sample_indices(fg.len(), presample.min(fg.len()), seed)
+        .into_iter()
+        .map(|j| fg[j])
+        .collect();
+    let pts: Vec<[f32; 3]> = pre.iter().map(|&i| frame.points[i]).collect();
+    let keep = voxel_unique(&pts, voxel)?;
+    let pick = sample_indices(keep.len(), count, seed.wrapping_add(1));
+    let idx: Vec<usize> = pick.iter().map(|&j| pre[keep[j]]).collect();
+    Ok(SampledFrame {
+        key: frame.key.clone(),
+        points: idx.iter().map(|&i| frame.points[i]).collect(),
+        rgb: idx
+            .iter()
+            .map(|&i| frame.rgb[i].map(|c| f32::from(c) / 255.0))
+            .collect(),
+        gt_nocs: idx.iter().map(|&i| frame.nocs[i]).collect(),
+    })
 }

@@ -3,7 +3,7 @@
 //! GarmentTracking so that a network need not learn rotation equivariance about the table normal from scratch
 //! (docs/models.md, "canonical yaw").
 
-use crate::data::sample::rotate_y;
+use crate::geom::rotate_y;
 
 /// Where local coordinates sit in the world: `local = rotate_y(p − centroid, yaw)`.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]

@@ -14,7 +14,6 @@ pub mod marching_cubes;
 pub mod plane;
 pub mod prealign;
 pub mod tps;
-pub mod voting;
 pub mod winding;
 
 use std::collections::HashMap;
@@ -22,6 +21,15 @@ use std::collections::HashMap;
 use crate::{Error, Result};
 
 pub use io::load_mesh;
+
+/// Rotates points by `angle` radians about the +Y (up) axis through the origin.
+pub fn rotate_y(points: &[[f32; 3]], angle: f32) -> Vec<[f32; 3]> {
+    let (s, c) = angle.sin_cos();
+    points
+        .iter()
+        .map(|p| [c * p[0] + s * p[2], p[1], -s * p[0] + c * p[2]])
+        .collect()
+}
 
 /// A triangle mesh: vertex positions and triangles.
 #[derive(Debug, Clone, PartialEq, Default)]

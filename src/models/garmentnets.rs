@@ -21,18 +21,20 @@
 //! are plain linear maps (the original ends them in ReLU + BatchNorm). The grip-point head is left out: its
 //! prediction is unused (and mis-decoded) in the original evaluation.
 
+use crate::contracts::{
+    Observation, PairBatch, PairSizes, PoseTracker, Prediction, Surface, Trainable, VolumeSampling,
+    NUM_PRESAMPLE,
+};
 use crate::geom::knn::check_points;
 use crate::geom::local_frame::{fit_clouds, LocalFrame};
 use crate::geom::marching_cubes::{
     gaussian_gradient_magnitude, marching_cubes, remove_faces_below,
 };
-use crate::geom::TriMesh;
+use crate::hub::ModelConfig;
 use crate::nn::bins::{bin_cross_entropy, decode_bins, nocs_bin, rows, to_rows};
 use crate::nn::dense3d::{UNet3D, UNet3DConfig};
 use crate::nn::grid::{grid_index, scatter_max_volume, trilinear_sample};
 use crate::nn::point::{MlpOrder, PointNet2, PointNet2Config, SaLevel, SharedMlp};
-use crate::track::{Observation, PoseTracker, Prediction, Surface};
-use crate::train::{PairBatch, PairSizes, Trainable, VolumeSampling};
 use crate::{Error, Result};
 use candle_core::{Device, Module, ModuleT, Tensor};
 use candle_nn::{Dropout, Linear, VarBuilder};
@@ -41,7 +43,89 @@ use serde::{Deserialize, Serialize};
 /// The model name stored in `config.json`.
 pub const MODEL_NAME: &str = "garmentnets";
 
-/// Configuration; mirrors `config.json`.
+/// How a GarmentNets checkpoint reconstructs the surface (inference options; `config.json`'s `"inference"`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Inference {
+    /// Grid on which the winding number is decoded for marching cubes (128 in the original).
+    pub surface_resolution: usize,
+    /// Iso-level of the surface (0.5).
+    pub surface_level: f32,
+    /// GarmentNets' hole filter: faces with a vertex whose Gaussian gradient magnitude (σ = 0.5 voxel) of the
+    /// decoded field is below this are removed; `None` keeps every face.
+    pub hole_gradient_threshold: Option<f32>,
+}
+
+impl Inference {
+    /// The original's: 128³, level 0.5, hole filter at 0.13.
+    pub fn paper() -> Self {
+        Inference {
+            surface_resolution: 128,
+            surface_level: 0.5,
+            hole_gradient_threshold: Some(0.13),
+        }
+    }
+
+    /// The CPU preset's: 64³, level 0.5, every face kept.
+    pub fn tiny() -> Self {
+        Inference {
+            surface_resolution: 64,
+            hole_gradient_threshold: None,
+            ..Inference::paper()
+        }
+    }
+}
+
+impl Default for Inference {
+    fn default() -> Self {
+        Inference::paper()
+    }
+}
+
+/// How GarmentNets trains (`training.json`): the winding-number queries and the loss weights.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Training {
+    /// Winding-number training queries per frame.
+    pub volume_queries: VolumeSampling,
+    /// Loss weights: NOCS CE (stage 1); winding-number MSE and warp MSE (stage 2).
+    pub loss_weights: [f64; 3],
+}
+
+impl Training {
+    /// The original's: 6000 uniform queries, unit weights.
+    pub fn paper() -> Self {
+        Training {
+            volume_queries: VolumeSampling {
+                count: 6000,
+                near_surface_fraction: 0.0,
+                near_surface_sigma: 0.0,
+                resolution: 128,
+            },
+            loss_weights: [1.0, 1.0, 1.0],
+        }
+    }
+
+    /// The CPU preset's: 2000 queries, half near the surface; warp ×10.
+    pub fn tiny() -> Self {
+        Training {
+            volume_queries: VolumeSampling {
+                count: 2000,
+                near_surface_fraction: 0.5,
+                near_surface_sigma: 0.02,
+                resolution: 64,
+            },
+            loss_weights: [1.0, 1.0, 10.0],
+        }
+    }
+}
+
+impl Default for Training {
+    fn default() -> Self {
+        Training::paper()
+    }
+}
+
+/// Configuration: the architecture, mirroring `config.json`; the inference options under `"inference"`; the
+/// training settings, which `config.json` never holds (`training.json`; [`crate::hub::ModelConfig`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Config {
     /// Always `"garmentnets"`: a checkpoint of another model is refused by name.
@@ -67,8 +151,6 @@ pub struct Config {
     pub unet: UNet3DConfig,
     /// Hidden widths of both implicit decoders.
     pub decoder_hidden: [usize; 2],
-    /// Winding-number training queries per frame.
-    pub volume_queries: VolumeSampling,
     /// Not in the original, which works in the gripper frame (gripper at the origin): positions relative to the
     /// frame's centroid, added back to the warp output, since VR-Folding's world frame puts the garment anywhere
     /// on the table (the same decision as GarmentTracking's `warp_centered`).
@@ -85,15 +167,25 @@ pub struct Config {
     /// lies (docs/models.md, "GarmentNets", run GN2).
     #[serde(default)]
     pub xyz_features: bool,
-    /// Grid on which the winding number is decoded for marching cubes (128 in the original).
-    pub surface_resolution: usize,
-    /// Iso-level of the surface (0.5).
-    pub surface_level: f32,
-    /// GarmentNets' hole filter: faces with a vertex whose Gaussian gradient magnitude (σ = 0.5 voxel) of the
-    /// decoded field is below this are removed; `None` keeps every face.
-    pub hole_gradient_threshold: Option<f32>,
-    /// Loss weights: NOCS CE (stage 1); winding-number MSE and warp MSE (stage 2).
-    pub loss_weights: [f64; 3],
+    /// Inference options.
+    #[serde(default)]
+    pub inference: Inference,
+    /// Training settings (`training.json`, not `config.json`).
+    #[serde(default, skip_serializing)]
+    pub training: Training,
+}
+
+impl ModelConfig for Config {
+    const MODEL: &'static str = MODEL_NAME;
+    const LEGACY_INFERENCE_KEYS: &'static [&'static str] = &[
+        "surface_resolution",
+        "surface_level",
+        "hole_gradient_threshold",
+    ];
+    const LEGACY_TRAINING_KEYS: &'static [&'static str] = &["volume_queries", "loss_weights"];
+    fn training_json(&self) -> Result<serde_json::Value> {
+        Ok(serde_json::to_value(self.training)?)
+    }
 }
 
 impl Config {
@@ -112,19 +204,11 @@ impl Config {
             volume_hidden: 137,
             unet: UNet3DConfig::paper(),
             decoder_hidden: [256, 256],
-            volume_queries: VolumeSampling {
-                count: 6000,
-                near_surface_fraction: 0.0,
-                near_surface_sigma: 0.0,
-                resolution: 128,
-            },
             centered: false,
             canonical_yaw: false,
             xyz_features: false,
-            surface_resolution: 128,
-            surface_level: 0.5,
-            hole_gradient_threshold: Some(0.13),
-            loss_weights: [1.0, 1.0, 1.0],
+            inference: Inference::paper(),
+            training: Training::paper(),
         }
     }
 
@@ -169,30 +253,23 @@ impl Config {
                 num_groups: 4,
             },
             decoder_hidden: [64, 64],
-            volume_queries: VolumeSampling {
-                count: 2000,
-                near_surface_fraction: 0.5,
-                near_surface_sigma: 0.02,
-                resolution: 64,
-            },
             centered: true,
             canonical_yaw: true,
             xyz_features: true,
-            surface_resolution: 64,
-            surface_level: 0.5,
-            hole_gradient_threshold: None,
-            loss_weights: [1.0, 1.0, 10.0],
+            inference: Inference::tiny(),
+            training: Training::tiny(),
         }
     }
 
     /// The per-frame sizes it trains and tracks at.
     pub fn pair_sizes(&self) -> PairSizes {
         PairSizes {
-            num_presample: 8000,
+            num_presample: NUM_PRESAMPLE,
             num_points: self.num_points,
             num_mesh_queries: self.num_mesh_queries,
             voxel_size: self.voxel_size,
-            volume: Some(self.volume_queries),
+            volume: Some(self.training.volume_queries),
+            planes: None,
         }
     }
 
@@ -204,10 +281,10 @@ impl Config {
         if self.nocs_bins < 2 || self.num_points == 0 || self.num_mesh_queries == 0 {
             return bad("bins, points and queries must be positive".into());
         }
-        if self.volume_size < 2 || self.surface_resolution < 2 {
+        if self.volume_size < 2 || self.inference.surface_resolution < 2 {
             return bad("volume and surface resolutions must be at least 2".into());
         }
-        if self.volume_queries.count == 0 {
+        if self.training.volume_queries.count == 0 {
             return bad("volume_queries.count must be positive".into());
         }
         if !(0.0..1.0).contains(&self.dropout) {
@@ -261,7 +338,7 @@ pub struct Canonical {
 
 /// One frame's full inference.
 #[derive(Debug, Clone)]
-pub struct Inference {
+pub struct InferenceOutput {
     /// Argmax NOCS of the points.
     pub nocs: Vec<[f32; 3]>,
     /// Largest softmax probability per axis.
@@ -484,9 +561,7 @@ impl GarmentNets {
     /// # Ok::<(), gaptdar::Error>(())
     /// ```
     pub fn from_pretrained(name: &str, device: &Device) -> Result<Self> {
-        crate::hub::load_model(name, MODEL_NAME, device, |cfg: &Config, vb| {
-            Self::new(cfg, vb)
-        })
+        crate::hub::load_model(name, device, |cfg: &Config, vb| Self::new(cfg, vb))
     }
 
     /// The configuration.
@@ -593,7 +668,7 @@ impl GarmentNets {
             return Err(Error::invalid("garmentnets: empty batch"));
         }
         check_rows("gt_nocs2", &x.gt_nocs2, b * self.cfg.num_points)?;
-        let [w_ce, w_wnf, w_warp] = self.cfg.loss_weights;
+        let [w_ce, w_wnf, w_warp] = self.cfg.training.loss_weights;
         match self.stage {
             Stage::Canonical => {
                 let c = self.canonical(&x.pos2, &x.rgb2, b, true)?;
@@ -606,7 +681,7 @@ impl GarmentNets {
                 })
             }
             Stage::Volume => {
-                let q = self.cfg.volume_queries.count;
+                let q = self.cfg.training.volume_queries.count;
                 check_rows("volume_queries", &x.volume_queries, b * q)?;
                 if x.volume_wnf.len() != b * q {
                     return Err(Error::invalid(format!(
@@ -649,7 +724,7 @@ impl GarmentNets {
         rgb: &[[f32; 3]],
         mesh_nocs: &[[f32; 3]],
         surface: bool,
-    ) -> Result<Inference> {
+    ) -> Result<InferenceOutput> {
         check_rows("mesh queries", mesh_nocs, mesh_nocs.len())?;
         let c = self.canonical(pos, rgb, 1, false)?;
         let nocs = to_rows(&decode_bins(&c.logits)?)?;
@@ -663,7 +738,7 @@ impl GarmentNets {
         } else {
             None
         };
-        Ok(Inference {
+        Ok(InferenceOutput {
             nocs,
             confidence,
             mesh_points,
@@ -673,7 +748,7 @@ impl GarmentNets {
 
     /// The winding number decoded on the `surface_resolution`³ NOCS grid (x slowest), in chunks.
     pub fn decode_field(&self, volume: &Tensor) -> Result<Vec<f32>> {
-        let r = self.cfg.surface_resolution;
+        let r = self.cfg.inference.surface_resolution;
         let step = 1.0 / (r - 1) as f32;
         let grid: Vec<[f32; 3]> = (0..r * r * r)
             .map(|i| [i / (r * r), (i / r) % r, i % r].map(|v| v as f32 * step))
@@ -691,17 +766,17 @@ impl GarmentNets {
 
     /// Marching cubes on the decoded field, the optional hole filter, and the warp field at every vertex.
     fn surface(&self, volume: &Tensor, frames: &[LocalFrame]) -> Result<Surface> {
-        let r = self.cfg.surface_resolution;
+        let r = self.cfg.inference.surface_resolution;
         let field = self.decode_field(volume)?;
         let step = 1.0 / (r - 1) as f32;
         let mut canonical = marching_cubes(
             &field,
             [r, r, r],
-            self.cfg.surface_level,
+            self.cfg.inference.surface_level,
             [0.0; 3],
             [step; 3],
         )?;
-        if let Some(t) = self.cfg.hole_gradient_threshold {
+        if let Some(t) = self.cfg.inference.hole_gradient_threshold {
             let g = gaussian_gradient_magnitude(&field, [r, r, r], 0.5)?;
             // GarmentNets reads the gradient at each vertex's floor voxel.
             let at: Vec<f32> = canonical
@@ -721,10 +796,8 @@ impl GarmentNets {
             to_rows(&self.warp(volume, &nocs, frames, false)?)?
         };
         Ok(Surface {
-            mesh: TriMesh {
-                verts,
-                faces: canonical.faces,
-            },
+            verts,
+            faces: canonical.faces,
             nocs,
         })
     }

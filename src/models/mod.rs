@@ -1,12 +1,17 @@
-//! The model zoo: one file per model, reading in its paper's (or released code's) order.
+//! The model zoo: one file (or folder) per model, reading in its paper's (or released code's) order; the fusion
+//! stage that GarmentTracking and GaPT-DAR share in [`fusion`]; the non-learned baseline in [`nn_propagation`].
 //!
 //! [`load_tracker`] builds any of them from a checkpoint, by the `"model"` field of its `config.json`.
 
+pub mod fusion;
 pub mod gaptdar;
 pub mod garmentnets;
 pub mod garmenttracking;
+pub mod nn_propagation;
 
-use crate::track::{NearestNeighborTracker, PoseTracker};
+pub use nn_propagation::NearestNeighborTracker;
+
+use crate::contracts::PoseTracker;
 use crate::{Error, Result};
 use candle_core::Device;
 

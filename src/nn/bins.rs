@@ -94,3 +94,9 @@ pub fn to_rows(t: &Tensor) -> Result<Vec<[f32; 3]>> {
     let v = t.flatten_all()?.to_vec1::<f32>()?;
     Ok(v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
 }
+
+/// A (B, N, 2) tensor as rows.
+pub fn to_rows2(t: &Tensor) -> Result<Vec<[f32; 2]>> {
+    let v = t.flatten_all()?.to_vec1::<f32>()?;
+    Ok(v.chunks_exact(2).map(|c| [c[0], c[1]]).collect())
+}

@@ -8,7 +8,7 @@
 //!
 //! ```
 //! use candle_core::{Device, Tensor};
-//! use gaptdar::geom::voting::{vote_plane, VoteHeads};
+//! use gaptdar::models::gaptdar::voting::{vote_plane, VoteHeads};
 //! let dev = Device::Cpu;
 //! let points = Tensor::new(&[[[0f32, 0.0, 0.0], [1.0, 0.0, 0.0]]], &dev).unwrap();     // (B, N, 3)
 //! let raw = Tensor::new(&[[[0f32, 1.0, 0.0, 0.5, 0.0, 0.0, 3.0],                          // (B, N, 7)
@@ -19,9 +19,12 @@
 //! assert_eq!(pivots.to_vec2::<f32>().unwrap(), [[0.5, 0.0, 0.0]]);
 //! ```
 
-use candle_core::{DType, Tensor};
+use candle_core::{DType, Device, Tensor};
 
-use super::plane::normalize_rows;
+use super::planes::normalize_rows;
+use crate::geom::gt_plane::heat_targets;
+use crate::geom::plane::Plane;
+use crate::nn::bins::rows;
 use crate::{Error, Result};
 
 /// Heat probability above which a point's normal enters the plane normal (the paper's 0.5).
@@ -193,5 +196,30 @@ pub fn vote_losses(heads: &VoteHeads, targets: &VoteTargets) -> Result<VoteLosse
         normal,
         offset,
         heat,
+    })
+}
+
+/// Voting targets of `points` (B·k rows) for the per-element planes.
+pub fn vote_targets(
+    planes: &[Plane],
+    points: &[[f32; 3]],
+    k: usize,
+    sigma: f32,
+    dev: &Device,
+) -> Result<VoteTargets> {
+    let b = planes.len();
+    let mut offsets = Vec::with_capacity(b * k);
+    let mut heat = Vec::with_capacity(b * k);
+    for (i, p) in planes.iter().enumerate() {
+        let pts = &points[i * k..(i + 1) * k];
+        let q = p.pivot();
+        offsets.extend(pts.iter().map(|x| [q[0] - x[0], q[1] - x[1], q[2] - x[2]]));
+        heat.extend(heat_targets(pts, q, sigma)?);
+    }
+    let normals: Vec<f32> = planes.iter().flat_map(|p| p.normal()).collect();
+    Ok(VoteTargets {
+        normals: Tensor::from_vec(normals, (b, 3), dev)?,
+        offsets: rows(&offsets, b, dev)?,
+        heat: Tensor::from_vec(heat, (b, k), dev)?,
     })
 }

@@ -1,0 +1,252 @@
+//! GaPT-DAR §4.2–4.4 on tensors: the votes and planes of both streams, the eq. (3) pre-alignment, the 2D
+//! deformation (2D PointNets, correlation on the TPS control grid, θ, the TPS warp) and the depth reconstruction;
+//! the direct3d ablation head.
+
+use candle_core::{DType, Device, Tensor};
+
+use super::planes::{planes_tensor, BatchPlanes};
+use super::voting::{vote_plane, VoteHeads};
+use super::{Deformation, Deformed, GaptDar, Projection};
+use crate::contracts::PlaneView;
+use crate::geom::plane::Plane;
+use crate::geom::prealign::PreAlignment;
+use crate::nn::bins::{rows, to_rows, to_rows2};
+use crate::nn::grid2d::{bilinear_sample, splat_bilinear, GridBox};
+use crate::nn::ops;
+use crate::Result;
+
+impl GaptDar {
+    // -- §4.2 voting-based projection ---------------------------------------------------------------------------
+
+    /// Raw votes (B, N, 7) of the observed stream and (B, M, 7) of the mesh stream.
+    pub(super) fn votes(
+        &self,
+        features: &Tensor,
+        pos2: &Tensor,
+        aligned: &Tensor,
+        queries: &Tensor,
+        train: bool,
+    ) -> Result<(Tensor, Tensor)> {
+        let (n, m) = (pos2.dim(1)?, aligned.dim(1)?);
+        let centred = |p: &Tensor, k: usize| -> Result<Tensor> {
+            Ok((p - ops::expand_points(&ops::mean_points(p)?, k)?)?)
+        };
+        let obs_in = Tensor::cat(&[features, &centred(pos2, n)?], 2)?;
+        let mesh_in = Tensor::cat(&[&centred(aligned, m)?, queries], 2)?;
+        Ok((
+            self.vote_observed.forward(&obs_in, train)?,
+            self.vote_mesh.forward(&mesh_in, train)?,
+        ))
+    }
+
+    /// The planes the configured projection gives from the votes (or from the points, for svd / xoz).
+    pub(super) fn predicted_planes(
+        &self,
+        pos2: &Tensor,
+        aligned: &Tensor,
+        votes: &(Tensor, Tensor),
+    ) -> Result<(BatchPlanes, BatchPlanes)> {
+        match self.cfg.inference.projection {
+            Projection::Voting => {
+                let (no, qo) = vote_plane(pos2, &VoteHeads::from_raw(&votes.0)?)?;
+                let (nm, qm) = vote_plane(aligned, &VoteHeads::from_raw(&votes.1)?)?;
+                Ok((
+                    BatchPlanes::new(&no.detach(), &qo.detach())?,
+                    BatchPlanes::new(&nm.detach(), &qm.detach())?,
+                ))
+            }
+            p => {
+                let fit = |t: &Tensor| -> Result<BatchPlanes> {
+                    let b = t.dim(0)?;
+                    let all = to_rows(t)?;
+                    let k = all.len() / b;
+                    let planes = (0..b)
+                        .map(|i| {
+                            let pts = &all[i * k..(i + 1) * k];
+                            if p == Projection::Svd {
+                                Plane::svd(pts)
+                            } else {
+                                Plane::xoz(pts)
+                            }
+                        })
+                        .collect::<Result<Vec<_>>>()?;
+                    planes_tensor(&planes, &self.device)
+                };
+                Ok((fit(pos2)?, fit(aligned)?))
+            }
+        }
+    }
+
+    // -- §4.3 deformation and §4.4 depth -------------------------------------------------------------------------
+
+    /// Maps the pre-aligned queries to task space. `point_nocs` (B, N, 3) are the observed points' NOCS,
+    /// `queries` (B, M, 3) the queries' NOCS; `planes` (observed, mesh).
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn deform(
+        &self,
+        features: &Tensor,
+        pos2: &Tensor,
+        point_nocs: &Tensor,
+        point_aligned: &Tensor,
+        aligned: &Tensor,
+        queries: &Tensor,
+        planes: (BatchPlanes, BatchPlanes),
+        train: bool,
+    ) -> Result<Deformed> {
+        let (b, n, _) = pos2.dims3()?;
+        let m = aligned.dim(1)?;
+        if self.cfg.inference.deformation == Deformation::Direct3d {
+            let points = self.direct_positions(features, aligned, queries)?;
+            return Ok(Deformed {
+                points,
+                warped: None,
+                depth: None,
+                depth_map: None,
+                radius: vec![1.0; b],
+                planes,
+                aligned: aligned.clone(),
+                view: None,
+            });
+        }
+        let (obs_plane, mesh_plane) = &planes;
+        let sw = obs_plane.project(pos2)?; // (B, N, 3): a, b, d
+        let sm = mesh_plane.project(aligned)?; // (B, M, 3)
+                                               // Radius of the observed footprint (constant for the gradient): both planes share it (same metric scale).
+        let radius: Vec<f32> = {
+            let ab = to_rows(&sw)?;
+            (0..b)
+                .map(|i| {
+                    let r = ab[i * n..(i + 1) * n]
+                        .iter()
+                        .map(|p| (p[0] * p[0] + p[1] * p[1]).sqrt())
+                        .fold(0.0f32, f32::max);
+                    1.05 * r.max(1e-3)
+                })
+                .collect()
+        };
+        let inv_r = Tensor::from_vec(
+            radius.iter().map(|r| 1.0 / r).collect::<Vec<_>>(),
+            (b, 1, 1),
+            &self.device,
+        )?;
+        let norm2 = |s: &Tensor, k: usize| -> Result<Tensor> {
+            Ok(s.narrow(2, 0, 2)?
+                .broadcast_mul(&inv_r.broadcast_as((b, k, 1))?.contiguous()?)?)
+        };
+        let (sw2, sm2) = (norm2(&sw, n)?, norm2(&sm, m)?);
+        // 2D PointNets and the correlation layer on the control grid.
+        let fw = self
+            .pointnet_observed
+            .forward_t(&Tensor::cat(&[&sw2, point_nocs], 2)?, train)?;
+        let fm = self
+            .pointnet_mesh
+            .forward_t(&Tensor::cat(&[&sm2, queries], 2)?, train)?;
+        let g = self.cfg.tps_grid;
+        let unit = GridBox::unit();
+        let (pw, _) = splat_bilinear(&sw2, &fw, &unit, g, g)?.mean(1e-3)?;
+        let (pm, _) = splat_bilinear(&sm2, &fm, &unit, g, g)?.mean(1e-3)?;
+        let c = fw.dim(2)?;
+        // (B, C, g, g) ⊙ (B, C, g, g) -> (B, C·g²) -> θ (B, g², 2)
+        let corr = (pw * pm)?.reshape((b, c * g * g))?;
+        let mut theta = self.regressor.forward(&corr)?.reshape((b, g * g, 2))?;
+        if self.cfg.tps_affine_init {
+            // The observed points' NOCS, pre-aligned and projected on the mesh plane, pair each point's mesh-plane
+            // position with its observed-plane one: their least-squares affine map starts θ.
+            let spn = norm2(&mesh_plane.project(point_aligned)?, n)?;
+            let init = self
+                .tps
+                .affine_theta(&to_rows2(&spn)?, &to_rows2(&sw2)?, b)?;
+            theta = (theta + Tensor::from_vec(init, (b, g * g, 2), &self.device)?)?;
+        }
+        // (B, M, 2), normalised observed-plane coordinates
+        let warped = self.tps.warp(&sm2, &theta)?;
+        // Depth: observed depths (cm) and warped-query features splatted on the observed plane.
+        let (hw, dn) = (self.cfg.depth_grid, 100.0);
+        let obs_vals = Tensor::cat(
+            &[
+                (sw.narrow(2, 2, 1)? * dn)?,
+                Tensor::ones((b, n, 1), DType::F32, &self.device)?,
+            ],
+            2,
+        )?;
+        let so = splat_bilinear(&sw2, &obs_vals, &unit, hw, hw)?;
+        // channel 0 of the weighted mean: the observed depth
+        let obs_depth = so.mean(1e-3)?.0.narrow(1, 0, 1)?;
+        let wd = warped.detach();
+        let sq = splat_bilinear(&wd, &fm, &unit, hw, hw)?;
+        let grid = Tensor::cat(&[&obs_depth, &so.weight, &sq.sum, &sq.weight], 1)?;
+        let depth_map = self.depth.forward(&grid)?; // (B, 1, H, W), cm
+        let depth_cm = bilinear_sample(&depth_map, &wd, &unit)?; // (B, M, 1)
+        let r = Tensor::from_vec(radius.clone(), (b, 1, 1), &self.device)?;
+        let ab = warped.broadcast_mul(&r.broadcast_as((b, m, 1))?.contiguous()?)?;
+        let depth = (&depth_cm / dn)?;
+        let points = planes.0.unproject(&Tensor::cat(&[&ab, &depth], 2)?)?;
+        let view = (!train)
+            .then(|| -> Result<PlaneView> {
+                Ok(PlaneView {
+                    observed: to_rows2(&sw2)?,
+                    mesh_before: to_rows2(&sm2)?,
+                    mesh_after: to_rows2(&warped)?,
+                })
+            })
+            .transpose()?;
+        Ok(Deformed {
+            view,
+            points,
+            warped: Some(ab),
+            depth: Some(depth),
+            depth_map: Some(depth_map),
+            radius,
+            planes,
+            aligned: aligned.clone(),
+        })
+    }
+
+    /// The direct3d ablation head: `[aligned − centroid, NOCS, global fused feature]` → displacement of each
+    /// pre-aligned query, (B, M, 3) task-space positions.
+    pub(super) fn direct_positions(
+        &self,
+        features: &Tensor,
+        aligned: &Tensor,
+        queries: &Tensor,
+    ) -> Result<Tensor> {
+        let m = aligned.dim(1)?;
+        let centre = ops::expand_points(&ops::mean_points(aligned)?, m)?;
+        let global = ops::expand_points(&ops::max_points(features)?, m)?;
+        let x = Tensor::cat(&[&(aligned - &centre)?, queries, &global], 2)?;
+        Ok((aligned + self.direct.forward(&x)?)?)
+    }
+
+    /// Pre-aligns each batch element's queries (B·M NOCS rows) onto its observed points (eq. 3), (B, M, 3).
+    pub(super) fn prealign(
+        &self,
+        queries: &[[f32; 3]],
+        pos2: &[[f32; 3]],
+        b: usize,
+    ) -> Result<(Tensor, Vec<PreAlignment>)> {
+        let (m, n) = (queries.len() / b, pos2.len() / b);
+        let mut out = Vec::with_capacity(queries.len());
+        let mut fits = Vec::with_capacity(b);
+        for i in 0..b {
+            // Target = the observed task-space points (docs/gaptdar.md, "Pre-alignment").
+            let fit = PreAlignment::fit(&queries[i * m..(i + 1) * m], &pos2[i * n..(i + 1) * n])?;
+            out.extend(fit.apply(&queries[i * m..(i + 1) * m]));
+            fits.push(fit);
+        }
+        Ok((rows(&out, b, &self.device)?, fits))
+    }
+}
+
+/// `points` (B·N rows) moved by each element's pre-alignment, (B, N, 3).
+pub(super) fn apply_fits(
+    fits: &[PreAlignment],
+    points: &[[f32; 3]],
+    b: usize,
+    dev: &Device,
+) -> Result<Tensor> {
+    let n = points.len() / b;
+    let moved: Vec<[f32; 3]> = (0..b)
+        .flat_map(|i| fits[i].apply(&points[i * n..(i + 1) * n]))
+        .collect();
+    rows(&moved, b, dev)
+}

@@ -1,0 +1,617 @@
+//! GaPT-DAR: *Category-level Garments Pose Tracking via Integrated 2D Deformation and 3D Reconstruction* (2024),
+//! as the paper describes it (`../shared/notes/gaptdar-paper.md` §3–4), in its order:
+//!
+//! - §4.1 inter-frame fusion: GarmentTracking's stages 1–2 ([`FusionStage`], shared code), giving the PC NOCS
+//!   `P*_{k+1}` of the observed points, the refined mesh NOCS `P′_{k+1}` of the M queries and fused features;
+//! - §4.2 voting-based projection, one plane per stream: the observed points (task space) and the pre-aligned
+//!   mesh queries (rest state, eq. 3); a three-layer MLP per point regresses `V_i ∈ R⁷` (normal, offset to the
+//!   pivot, heat) and [`vote_plane`] aggregates them; ablations `svd` and `xoz`;
+//! - §4.3 garment deformation: 2D PointNet features of both projections, a correlation layer (features pooled
+//!   onto the TPS control grid, multiplied element-wise), a regressor to θ, the TPS warp `T(S′_m | θ)` from the
+//!   mesh plane to the observed plane, `L_GD` (eq. 4); ablation `direct3d`;
+//! - §4.4 depth reconstruction: the observed depths and the warped queries splatted onto an H × W grid over the
+//!   observed plane, a conv2d regressor to the depth map, bilinear read-out per query, `L_c` (eq. 5), `L_g`
+//!   (eq. 6); output `q + a·e₁ + b·e₂ + d·u` per query (the "mesh Task").
+//!
+//! The parts: [`blocks`] (the learned blocks), [`planes`] and [`voting`] (§4.2 on tensors), [`deform`] (§4.2–4.4
+//! of a forward pass). The ground-truth planes the voting heads learn from are training targets, built by
+//! `train::targets` into [`PairBatch::gt_planes`], never here.
+//!
+//! Decisions where the paper is silent are in `docs/gaptdar.md`; each has a one-line comment here.
+
+pub mod blocks;
+pub mod deform;
+pub mod planes;
+pub mod voting;
+
+use candle_core::{Device, Tensor};
+use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
+
+use crate::contracts::{
+    Observation, PairBatch, PairSizes, PlaneSearch, PlaneView, PoseTracker, Prediction, Trainable,
+};
+use crate::geom::plane::Plane;
+use crate::geom::tps::Tps;
+use crate::hub::ModelConfig;
+use crate::models::fusion::{check_batch, Batch, FusionConfig, FusionStage, NocsDecoding};
+use crate::nn::bins::{rows, to_rows};
+use crate::nn::grid2d::{depth_log_l1, sobel_gradient_loss, splat_bilinear, GridBox};
+use crate::nn::point::{MlpOrder, SharedMlp};
+use crate::{Error, Result};
+use blocks::{DepthNet, PlainMlp, VoteNet};
+use deform::apply_fits;
+use planes::{plane_of, planes_tensor, BatchPlanes};
+use voting::{vote_losses, vote_targets, VoteHeads};
+
+/// The model name stored in `config.json`.
+pub const MODEL_NAME: &str = "gaptdar";
+
+/// How the projection planes are found (paper Table 2).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Projection {
+    /// §4.2: learned per-point votes.
+    Voting,
+    /// Normal = the smallest singular vector of the stream's points, pivot = their centroid.
+    Svd,
+    /// Normal = world Y, pivot = the centroid.
+    Xoz,
+}
+
+/// How the queries reach task space (paper Fig. 4).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Deformation {
+    /// §4.3–4.4: TPS in the plane, then depth along the normal.
+    Tps2d,
+    /// Regress the queries' task-space positions directly from the same features (no plane).
+    Direct3d,
+}
+
+/// Weights of the loss terms.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LossWeights {
+    /// Stage-1 bin cross-entropy.
+    pub nocs_ce: f64,
+    /// Refined bin cross-entropy.
+    pub refined_ce: f64,
+    /// Refined mesh NOCS MSE.
+    pub mesh_nocs: f64,
+    /// Voting normal loss (both streams).
+    pub vote_normal: f64,
+    /// Voting offset loss (both streams).
+    pub vote_offset: f64,
+    /// Voting heat loss (both streams).
+    pub vote_heat: f64,
+    /// `L_GD` (or the direct3d position loss).
+    pub deformation: f64,
+    /// λ_c of eq. (7).
+    pub depth_consistency: f64,
+    /// λ_g of eq. (7).
+    pub depth_gradient: f64,
+}
+
+/// How a GaPT-DAR checkpoint tracks (inference options; `config.json`'s `"inference"`): the fusion stage's
+/// decoding and the ablation switches of Table 2 and Fig. 4, which one checkpoint serves.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Inference {
+    /// How the point-NOCS logits are decoded.
+    #[serde(flatten)]
+    pub decoding: NocsDecoding,
+    /// How the projection planes are found.
+    pub projection: Projection,
+    /// How the queries reach task space.
+    pub deformation: Deformation,
+}
+
+impl Default for Inference {
+    /// The paper's model: voting planes, TPS in 2D; the released decoding.
+    fn default() -> Self {
+        Inference {
+            decoding: NocsDecoding::default(),
+            projection: Projection::Voting,
+            deformation: Deformation::Tps2d,
+        }
+    }
+}
+
+fn yes() -> bool {
+    true
+}
+
+/// How GaPT-DAR trains (`training.json`): loss weights, the voting targets' σ, the GT plane search.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Training {
+    /// σ of the heat targets, metres.
+    pub heat_sigma: f32,
+    /// Train the direct3d head alongside tps2d (on detached features), so one checkpoint serves both arms of
+    /// the deformation ablation. Absent: on (how every checkpoint so far was trained).
+    #[serde(default = "yes")]
+    pub aux_direct_head: bool,
+    /// GT plane search: candidate normals.
+    pub gt_plane_candidates: usize,
+    /// GT plane search: raster resolution.
+    pub gt_plane_resolution: usize,
+    /// Weights of the loss terms.
+    pub loss_weights: LossWeights,
+}
+
+impl Training {
+    /// The paper preset's settings (1024 candidate normals on a 128² raster).
+    pub fn paper() -> Self {
+        Training {
+            heat_sigma: 0.05,
+            aux_direct_head: true,
+            gt_plane_candidates: 1024,
+            gt_plane_resolution: 128,
+            loss_weights: LossWeights::default_weights(),
+        }
+    }
+
+    /// The CPU preset's: 256 directions (≈ 9° apart) on a 64² raster, ≈ 40 ms per mesh, cached per frame.
+    pub fn tiny() -> Self {
+        Training {
+            gt_plane_candidates: 256,
+            gt_plane_resolution: 64,
+            ..Training::paper()
+        }
+    }
+}
+
+impl Default for Training {
+    fn default() -> Self {
+        Training::paper()
+    }
+}
+
+/// Configuration: the architecture (the fusion-stage fields flattened into it), mirroring `config.json`; the
+/// inference options under `"inference"`; the training settings, which `config.json` never holds
+/// (`training.json`; [`crate::hub::ModelConfig`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Config {
+    /// Always `"gaptdar"`.
+    pub model: String,
+    /// §4.1, GarmentTracking's stages 1–2.
+    #[serde(flatten)]
+    pub fusion: FusionConfig,
+    /// Hidden widths of the voting MLPs (three layers: input → h1 → h2 → 7).
+    pub vote_hidden: [usize; 2],
+    /// Widths of the 2D PointNets over `(a, b, NOCS)`.
+    pub pointnet2d: [usize; 2],
+    /// TPS control grid edge g (g² control points).
+    pub tps_grid: usize,
+    /// θ = the least-squares affine map between the planes given by the observed points' NOCS, plus the
+    /// regressor's residual (docs/gaptdar.md, "TPS initialisation"); off: the regressor alone, as printed.
+    #[serde(default)]
+    pub tps_affine_init: bool,
+    /// Hidden widths of the θ regressor.
+    pub regressor_hidden: [usize; 2],
+    /// Depth map edge (H = W).
+    pub depth_grid: usize,
+    /// Channels of the depth regressor's hidden convolutions.
+    pub depth_channels: usize,
+    /// Inference options.
+    #[serde(default)]
+    pub inference: Inference,
+    /// Training settings (`training.json`, not `config.json`).
+    #[serde(default, skip_serializing)]
+    pub training: Training,
+}
+
+impl ModelConfig for Config {
+    const MODEL: &'static str = MODEL_NAME;
+    const LEGACY_INFERENCE_KEYS: &'static [&'static str] = &[
+        "soft_decode_window",
+        "tracked_nocs_head",
+        "report_decode_window",
+        "projection",
+        "deformation",
+    ];
+    const LEGACY_TRAINING_KEYS: &'static [&'static str] = &[
+        "heat_sigma",
+        "aux_direct_head",
+        "gt_plane_candidates",
+        "gt_plane_resolution",
+        "loss_weights",
+    ];
+    fn training_json(&self) -> Result<serde_json::Value> {
+        Ok(serde_json::to_value(&self.training)?)
+    }
+}
+
+impl Config {
+    /// The paper's sizes on GarmentTracking's released fusion stage.
+    pub fn paper() -> Self {
+        Config {
+            model: MODEL_NAME.into(),
+            fusion: FusionConfig::paper(),
+            vote_hidden: [256, 256],
+            pointnet2d: [128, 256],
+            tps_grid: 6,
+            tps_affine_init: true,
+            regressor_hidden: [512, 256],
+            depth_grid: 64,
+            depth_channels: 64,
+            inference: Inference::default(),
+            training: Training::paper(),
+        }
+    }
+
+    /// The CPU preset on [`FusionConfig::tiny`] (the same fusion stage as `garmenttracking-shirt`).
+    pub fn tiny() -> Self {
+        Config {
+            model: MODEL_NAME.into(),
+            fusion: FusionConfig::tiny(),
+            vote_hidden: [64, 64],
+            pointnet2d: [32, 32],
+            tps_grid: 5,
+            tps_affine_init: true,
+            regressor_hidden: [128, 64],
+            depth_grid: 32,
+            depth_channels: 16,
+            inference: Inference::default(),
+            training: Training::tiny(),
+        }
+    }
+
+    fn check(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::Config(format!("gaptdar config: {m}")));
+        if self.model != MODEL_NAME {
+            return bad(format!("model is {:?}", self.model));
+        }
+        self.fusion.check(MODEL_NAME)?;
+        self.inference
+            .decoding
+            .check(MODEL_NAME, self.fusion.nocs_bins)?;
+        let t = &self.training;
+        if self.tps_grid < 2 || self.depth_grid < 4 {
+            return bad("tps_grid must be ≥ 2 and depth_grid ≥ 4".into());
+        }
+        if t.heat_sigma.is_nan()
+            || t.heat_sigma <= 0.0
+            || t.gt_plane_candidates == 0
+            || t.gt_plane_resolution < 4
+        {
+            return bad("heat_sigma, GT plane candidates and resolution must be positive".into());
+        }
+        Ok(())
+    }
+}
+
+impl LossWeights {
+    /// GarmentTracking's weights for its terms; metre-valued terms ×10 so that each starts near CE/10
+    /// (docs/gaptdar.md, "Loss weights").
+    pub fn default_weights() -> Self {
+        LossWeights {
+            nocs_ce: 1.0,
+            refined_ce: 1.0,
+            mesh_nocs: 10.0,
+            vote_normal: 1.0,
+            vote_offset: 10.0,
+            vote_heat: 1.0,
+            deformation: 10.0,
+            depth_consistency: 1.0,
+            depth_gradient: 1.0,
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------------------------
+// The model
+// ---------------------------------------------------------------------------------------------------------------
+
+/// What the deformation stage produced for a batch.
+#[derive(Debug, Clone)]
+pub struct Deformed {
+    /// (B, M, 3) task-space query positions.
+    pub points: Tensor,
+    /// (B, M, 2) warped queries in the observed plane (metres), for tps2d.
+    pub warped: Option<Tensor>,
+    /// (B, M, 1) read-out depths (metres), for tps2d.
+    pub depth: Option<Tensor>,
+    /// (B, 1, H, W) the depth map (centimetres), for tps2d.
+    pub depth_map: Option<Tensor>,
+    /// Normalisation radius per batch element (metres): plane coordinates / radius ∈ [−1, 1]².
+    pub radius: Vec<f32>,
+    /// The planes used (observed, mesh).
+    pub planes: (BatchPlanes, BatchPlanes),
+    /// Normalised plane coordinates (B·N / B·M rows): observed points, queries before and after the TPS.
+    pub view: Option<PlaneView>,
+    /// (B, M, 3) pre-aligned queries.
+    pub aligned: Tensor,
+}
+
+/// What one inference step returns.
+#[derive(Debug, Clone)]
+pub struct InferenceOutput {
+    /// Decoded NOCS of the observed points to report, and the tracked ones to carry where they differ, as
+    /// [`Prediction::nocs`] / [`Prediction::carried_nocs`] (`NocsDecoding::reported_point_nocs`; by default the
+    /// refined head's argmax, nothing else carried).
+    pub nocs: Vec<[f32; 3]>,
+    pub carried_nocs: Option<Vec<[f32; 3]>>,
+    /// The refiner's mesh NOCS of the queries.
+    pub refined_mesh_nocs: Vec<[f32; 3]>,
+    pub deformed: Deformed,
+}
+
+/// The named loss terms of one training step.
+#[derive(Debug, Clone)]
+pub struct Losses {
+    pub total: Tensor,
+    pub terms: Vec<(&'static str, f32)>,
+}
+
+/// GaPT-DAR: fusion stage + voting projection + 2D deformation + depth reconstruction.
+#[derive(Debug, Clone)]
+pub struct GaptDar {
+    cfg: Config,
+    fusion: FusionStage,
+    vote_observed: VoteNet,
+    vote_mesh: VoteNet,
+    pointnet_observed: SharedMlp,
+    pointnet_mesh: SharedMlp,
+    regressor: PlainMlp,
+    tps: Tps,
+    depth: DepthNet,
+    direct: PlainMlp,
+    device: Device,
+}
+
+impl GaptDar {
+    /// Builds the network; tensor names `predictor.*`, `refiner.*` (the fusion stage, as GarmentTracking's),
+    /// `vote_observed.*`, `vote_mesh.*`, `pointnet_observed.*`, `pointnet_mesh.*`, `regressor.*`, `depth.*`,
+    /// `direct.*`.
+    pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        cfg.check()?;
+        let f = cfg.fusion.feature_dim;
+        let [c1, c2] = cfg.pointnet2d;
+        let g2 = cfg.tps_grid * cfg.tps_grid;
+        let [r1, r2] = cfg.regressor_hidden;
+        Ok(Self {
+            cfg: cfg.clone(),
+            fusion: FusionStage::new(&cfg.fusion, vb.clone())?,
+            // observed stream: [fused feature, xyz − centroid]; mesh stream: [aligned xyz − centroid, NOCS]
+            vote_observed: VoteNet::new(f + 3, cfg.vote_hidden, vb.pp("vote_observed"))?,
+            vote_mesh: VoteNet::new(6, cfg.vote_hidden, vb.pp("vote_mesh"))?,
+            // (a, b) / radius and the point's NOCS: without the NOCS the correlation sees two silhouettes only
+            pointnet_observed: SharedMlp::new(
+                &[5, c1, c2],
+                MlpOrder::BnRelu,
+                false,
+                vb.pp("pointnet_observed"),
+            )?,
+            pointnet_mesh: SharedMlp::new(
+                &[5, c1, c2],
+                MlpOrder::BnRelu,
+                false,
+                vb.pp("pointnet_mesh"),
+            )?,
+            regressor: PlainMlp::new(&[c2 * g2, r1, r2, 2 * g2], true, vb.pp("regressor"))?,
+            tps: Tps::new(cfg.tps_grid)?,
+            // splatted channels: observed depth mean and density, warped-query features and density
+            depth: DepthNet::new(2 + c2 + 1, cfg.depth_channels, vb.pp("depth"))?,
+            direct: PlainMlp::new(&[6 + f, r1, r2, 3], true, vb.pp("direct"))?,
+            device: vb.device().clone(),
+        })
+    }
+
+    /// Loads a checkpoint by name or path (see [`crate::hub::resolve`]).
+    pub fn from_pretrained(name: &str, device: &Device) -> Result<Self> {
+        crate::hub::load_model(name, device, |cfg: &Config, vb| Self::new(cfg, vb))
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &Config {
+        &self.cfg
+    }
+
+    /// This model with another projection or deformation switch (the ablations evaluated on one checkpoint).
+    pub fn with_ablation(mut self, projection: Projection, deformation: Deformation) -> Self {
+        self.cfg.inference.projection = projection;
+        self.cfg.inference.deformation = deformation;
+        self
+    }
+
+    /// Replaces the inference options (the weights do not depend on them).
+    pub fn set_inference(&mut self, inference: Inference) -> Result<()> {
+        inference
+            .decoding
+            .check(MODEL_NAME, self.cfg.fusion.nocs_bins)?;
+        self.cfg.inference = inference;
+        Ok(())
+    }
+
+    /// The training loss: fusion terms, voting terms of both streams against the GT planes, and — projected
+    /// with the GT planes and teacher-forced with GT point and mesh NOCS — `L_GD`, `L_c`, `L_g`.
+    pub fn forward_train(&self, x: &Batch) -> Result<Losses> {
+        check_batch(x, &self.cfg.fusion, true)?;
+        let b = x.batch_size;
+        let (n, m) = (self.cfg.fusion.num_points, self.cfg.fusion.num_mesh_queries);
+        if x.gt_planes.len() != b {
+            return Err(Error::invalid(format!(
+                "gaptdar training needs the GT plane targets of every pair (train::pair_batch with the model's \
+                 pair sizes): {} for {b} pairs",
+                x.gt_planes.len()
+            )));
+        }
+        let out = self.fusion.forward(x, true)?;
+        let [ce, rce, mesh_mse] = self.fusion.losses(&out, x)?;
+        let dev = &self.device;
+        let pos2 = rows(&x.pos2, b, dev)?;
+        let gt_q = rows(&x.gt_mesh_nocs, b, dev)?;
+        let (aligned, fits) = self.prealign(&x.gt_mesh_nocs, &x.pos2, b)?;
+        let votes = self.votes(&out.features, &pos2, &aligned, &gt_q, true)?;
+        // GT planes: observed from the task-space mesh; mesh stream = the rest plane moved by the pre-alignment.
+        let mut obs_planes = Vec::with_capacity(b);
+        let mut mesh_planes = Vec::with_capacity(b);
+        for (p, fit) in x.gt_planes.iter().zip(&fits) {
+            obs_planes.push(plane_of(&p.observed)?);
+            mesh_planes.push(Plane::new(p.rest.normal, fit.apply_point(p.rest.pivot))?);
+        }
+        let aligned_rows = to_rows(&aligned)?;
+        let vt_obs = vote_targets(&obs_planes, &x.pos2, n, self.cfg.training.heat_sigma, dev)?;
+        let vt_mesh = vote_targets(
+            &mesh_planes,
+            &aligned_rows,
+            m,
+            self.cfg.training.heat_sigma,
+            dev,
+        )?;
+        let lo = vote_losses(&VoteHeads::from_raw(&votes.0)?, &vt_obs)?;
+        let lm = vote_losses(&VoteHeads::from_raw(&votes.1)?, &vt_mesh)?;
+        let planes = (
+            planes_tensor(&obs_planes, dev)?,
+            planes_tensor(&mesh_planes, dev)?,
+        );
+        let gt_pts = rows(&x.gt_mesh_points, b, dev)?;
+        let point_nocs = rows(&x.gt_nocs2, b, dev)?;
+        let point_aligned = apply_fits(&fits, &x.gt_nocs2, b, dev)?;
+        let d = self.deform(
+            &out.features,
+            &pos2,
+            &point_nocs,
+            &point_aligned,
+            &aligned,
+            &gt_q,
+            planes,
+            true,
+        )?;
+        let w = &self.cfg.training.loss_weights;
+        let s = |t: &Tensor| t.to_scalar::<f32>();
+        let mut terms = vec![
+            ("ce", s(&ce)?),
+            ("ce_ref", s(&rce)?),
+            ("mesh", s(&mesh_mse)?),
+        ];
+        let mut total = ((((&ce * w.nocs_ce)? + (&rce * w.refined_ce)?)?
+            + (&mesh_mse * w.mesh_nocs)?)?
+            + ((&lo.normal + &lm.normal)? * w.vote_normal)?)?;
+        total = ((total + ((&lo.offset + &lm.offset)? * w.vote_offset)?)?
+            + ((&lo.heat + &lm.heat)? * w.vote_heat)?)?;
+        terms.push(("vote_n", s(&(&lo.normal + &lm.normal)?)?));
+        terms.push(("vote_o", s(&(&lo.offset + &lm.offset)?)?));
+        terms.push(("vote_h", s(&(&lo.heat + &lm.heat)?)?));
+        match (&d.warped, &d.depth, &d.depth_map) {
+            (Some(ab), Some(depth), Some(map)) => {
+                // Targets: each query's GT position in the observed plane (a, b) and its depth d along u.
+                let gt_abd = d.planes.0.project(&gt_pts)?;
+                let gt_ab = gt_abd.narrow(2, 0, 2)?;
+                let gt_d = gt_abd.narrow(2, 2, 1)?;
+                // L_GD (eq. 4): L1 of the warp error, metres (the printed ∇ read as the difference itself).
+                let l_gd = ((ab - &gt_ab)?.abs()?.sum_keepdim(2)?.mean_all())?;
+                let l_c = depth_log_l1(&(depth * 100.0)?, &(&gt_d * 100.0)?, None)?;
+                let inv_r = Tensor::from_vec(
+                    d.radius.iter().map(|r| 1.0 / r).collect::<Vec<_>>(),
+                    (b, 1, 1),
+                    dev,
+                )?;
+                let gt_ab_n = gt_ab.broadcast_mul(&inv_r.broadcast_as((b, m, 1))?.contiguous()?)?;
+                let hw = self.cfg.depth_grid;
+                let sg = splat_bilinear(&gt_ab_n, &(&gt_d * 100.0)?, &GridBox::unit(), hw, hw)?;
+                let (gt_map, mask) = sg.mean(1e-3)?;
+                let l_g = sobel_gradient_loss(map, &gt_map, Some(&mask))?;
+                total = (((total + (&l_gd * w.deformation)?)? + (&l_c * w.depth_consistency)?)?
+                    + (&l_g * w.depth_gradient)?)?;
+                terms.push(("gd", s(&l_gd)?));
+                terms.push(("depth_c", s(&l_c)?));
+                terms.push(("depth_g", s(&l_g)?));
+                // The direct3d head trains alongside on detached features (its own parameters only), so one
+                // checkpoint serves both arms of the deformation ablation (docs/gaptdar.md, "Ablations").
+                if self.cfg.training.aux_direct_head {
+                    let direct = self.direct_positions(&out.features.detach(), &aligned, &gt_q)?;
+                    let l = ((direct - &gt_pts)?.abs()?.sum_keepdim(2)?.mean_all())?;
+                    total = (total + (&l * w.deformation)?)?;
+                    terms.push(("direct", s(&l)?));
+                }
+            }
+            _ => {
+                let l = ((&d.points - &gt_pts)?.abs()?.sum_keepdim(2)?.mean_all())?;
+                total = (total + (&l * w.deformation)?)?;
+                terms.push(("direct", s(&l)?));
+            }
+        }
+        Ok(Losses { total, terms })
+    }
+
+    /// One inference step: fusion, predicted planes, deformation.
+    pub fn infer(&self, x: &Batch, refine_mesh: bool) -> Result<InferenceOutput> {
+        let out = self.fusion.forward(x, false)?;
+        let b = x.batch_size;
+        let dev = &self.device;
+        // The fusion stage's decoding options (defaults: the refined logits' argmax, as GarmentTracking's code).
+        let decoding = self.cfg.inference.decoding;
+        let tracked = decoding.tracked_point_nocs(&out)?;
+        let nocs = rows(&tracked, b, dev)?;
+        let refined = to_rows(&out.refined_mesh_nocs)?;
+        // Queries: the refined mesh NOCS on the steps that refine, else the carried ones (as GarmentTracking).
+        let queries = if refine_mesh {
+            refined.clone()
+        } else {
+            x.mesh_nocs.clone()
+        };
+        let pos2 = rows(&x.pos2, b, dev)?;
+        let (aligned, fits) = self.prealign(&queries, &x.pos2, b)?;
+        let point_aligned = apply_fits(&fits, &tracked, b, dev)?;
+        let q = rows(&queries, b, dev)?;
+        let votes = self.votes(&out.features, &pos2, &aligned, &q, false)?;
+        let planes = self.predicted_planes(&pos2, &aligned, &votes)?;
+        let deformed = self.deform(
+            &out.features,
+            &pos2,
+            &nocs,
+            &point_aligned,
+            &aligned,
+            &q,
+            planes,
+            false,
+        )?;
+        let (reported, carried_nocs) = decoding.reported_point_nocs(&out, tracked)?;
+        Ok(InferenceOutput {
+            nocs: reported,
+            carried_nocs,
+            refined_mesh_nocs: refined,
+            deformed,
+        })
+    }
+}
+
+impl PoseTracker for GaptDar {
+    fn name(&self) -> &str {
+        MODEL_NAME
+    }
+
+    fn sizes(&self) -> Option<PairSizes> {
+        Some(self.cfg.fusion.pair_sizes())
+    }
+
+    fn step(&mut self, obs: &Observation) -> Result<Prediction> {
+        let x = self.cfg.fusion.observation_batch(MODEL_NAME, obs)?;
+        let inf = self.infer(&x, obs.refine_mesh)?;
+        Ok(Prediction {
+            nocs: inf.nocs,
+            mesh_points: to_rows(&inf.deformed.points)?,
+            refined_mesh_nocs: obs.refine_mesh.then_some(inf.refined_mesh_nocs),
+            carried_nocs: inf.carried_nocs,
+            plane_view: inf.deformed.view,
+            surface: None,
+        })
+    }
+}
+
+impl Trainable for GaptDar {
+    fn pair_sizes(&self) -> PairSizes {
+        PairSizes {
+            planes: Some(PlaneSearch {
+                candidates: self.cfg.training.gt_plane_candidates,
+                resolution: self.cfg.training.gt_plane_resolution,
+            }),
+            ..self.cfg.fusion.pair_sizes()
+        }
+    }
+
+    fn loss(&self, batch: &PairBatch) -> Result<(Tensor, Vec<(&'static str, f32)>)> {
+        let l = self.forward_train(batch)?;
+        Ok((l.total, l.terms))
+    }
+}

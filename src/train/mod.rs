@@ -1,0 +1,244 @@
+//! Training on frame pairs (k, k+1) from any VR-Folding-layout roots, real or generated.
+//!
+//! - Pairs: consecutive samples of one video, both inside grip intervals ([`Dataset::frame_pairs`]), from the
+//!   train split of every root; validation uses the val split (or, for roots too small to have one, a seeded
+//!   tenth of the train pairs, said in the report).
+//! - Per pair ([`pairs`]), GarmentTracking's pipeline and augmentation (`tracking_dataset.py`): both frames through
+//!   [`crate::data::sample::sample_frame`]; `M` area-weighted surface samples with one seed for both frames, so the targets are exact
+//!   correspondences; a rotation about world Y by U(−180°, 180°) shared by both frames and the targets; frame k's
+//!   NOCS perturbed `(y − 0.5)⊙s + 0.5 + o` with `s ~ U(0.8, 1.2)³`, `o ~ U(0, 0.1)³`; the mesh queries
+//!   perturbed `(q − 0.5)⊙s' + 0.5` with `s' ~ U(0.8, 1.2)³` while their target stays `q`.
+//! - Targets beyond the pair's points (winding numbers, GT planes) from [`targets`], as the model's
+//!   [`crate::contracts::PairSizes`] asks.
+//! - AdamW with linear warm-up and cosine decay to a tenth of the peak rate, a step budget and an optional
+//!   wall-clock budget, periodic validation.
+
+pub mod card;
+pub mod pairs;
+pub mod targets;
+
+pub use card::{model_card, CardInfo};
+pub use pairs::{pair_batch, pair_batch_between, pair_batch_with, Augment};
+pub use targets::{volume_targets, Targets};
+
+use crate::contracts::{PairBatch, Trainable};
+use crate::data::{Dataset, Split};
+use crate::{Error, Result};
+use candle_nn::{Optimizer, VarMap};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::time::Instant;
+
+/// Options of [`train`].
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TrainOptions {
+    pub steps: usize,
+    /// Stop after this many minutes of wall time, whatever `steps` says.
+    pub minutes: Option<f64>,
+    pub batch_size: usize,
+    pub lr: f64,
+    pub weight_decay: f64,
+    pub warmup_steps: usize,
+    /// Validate every this many steps (and at the end).
+    pub val_every: usize,
+    /// Pairs per validation.
+    pub val_pairs: usize,
+    pub augment: Augment,
+    /// Train on pairs up to this many samples apart ([`Dataset::frame_pairs_strided`]); 1 = consecutive pairs, as
+    /// released. Validation always uses consecutive pairs.
+    pub max_stride: usize,
+    pub seed: u64,
+}
+
+impl Default for TrainOptions {
+    fn default() -> Self {
+        TrainOptions {
+            steps: 2000,
+            minutes: None,
+            batch_size: 4,
+            lr: 1e-3,
+            weight_decay: 1e-4,
+            warmup_steps: 100,
+            val_every: 200,
+            val_pairs: 16,
+            augment: Augment::RELEASED,
+            max_stride: 1,
+            seed: 0,
+        }
+    }
+}
+
+/// Learning rate at `step`: linear warm-up, then cosine from `lr` down to `lr / 10` at `total`.
+pub fn learning_rate(step: usize, total: usize, lr: f64, warmup: usize) -> f64 {
+    if step < warmup {
+        return lr * (step + 1) as f64 / warmup as f64;
+    }
+    let t = (step - warmup) as f64 / (total.saturating_sub(warmup)).max(1) as f64;
+    let floor = lr / 10.0;
+    floor + (lr - floor) * 0.5 * (1.0 + (std::f64::consts::PI * t.min(1.0)).cos())
+}
+
+/// What the trainer reports after each step.
+#[derive(Debug, Clone)]
+pub struct Progress {
+    pub step: usize,
+    pub steps: usize,
+    pub loss: f32,
+    pub terms: Vec<(&'static str, f32)>,
+    pub lr: f64,
+    pub val_loss: Option<f32>,
+    pub elapsed_s: f64,
+}
+
+/// The outcome of a run, for the model card.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct TrainReport {
+    pub steps: usize,
+    pub wall_seconds: f64,
+    pub train_pairs: usize,
+    pub val_pairs: usize,
+    /// Whether validation pairs came from the val split (false: held out of train, the roots had no val split).
+    pub val_from_split: bool,
+    pub final_train_loss: f32,
+    /// `(step, mean validation loss)`.
+    pub val_history: Vec<(usize, f32)>,
+    pub options: TrainOptions,
+}
+
+/// Trains `model` (whose variables live in `varmap`) on the frame pairs of `roots`.
+pub fn train(
+    model: &impl Trainable,
+    varmap: &VarMap,
+    roots: &[Dataset],
+    opts: &TrainOptions,
+    mut progress: impl FnMut(&Progress),
+) -> Result<TrainReport> {
+    let mut train_pairs = Vec::new();
+    let mut val_pairs = Vec::new();
+    for (r, ds) in roots.iter().enumerate() {
+        train_pairs.extend(
+            ds.frame_pairs_strided(Split::Train, opts.max_stride.max(1))?
+                .into_iter()
+                .map(|(k, k2)| (r, k, k2)),
+        );
+        val_pairs.extend(
+            ds.frame_pairs(Split::Val)?
+                .into_iter()
+                .map(|(k, k2)| (r, k, k2)),
+        );
+    }
+    let val_from_split = !val_pairs.is_empty();
+    if !val_from_split {
+        // Hold out every tenth consecutive train pair, seeded, so validation still measures unseen frames (longer
+        // strides stay in training: validation uses consecutive pairs only).
+        let mut r = ChaCha8Rng::seed_from_u64(opts.seed ^ 0x5eed);
+        let (mut t, mut v) = (Vec::new(), Vec::new());
+        for p in train_pairs {
+            if p.2 == p.1 + 1 && r.random_range(0..10) == 0 {
+                v.push(p)
+            } else {
+                t.push(p)
+            }
+        }
+        train_pairs = t;
+        val_pairs = v;
+    }
+    if train_pairs.is_empty() {
+        return Err(Error::invalid(
+            "no training pairs: the roots have no consecutive frames inside grip intervals",
+        ));
+    }
+    let sizes = model.pair_sizes();
+    let targets = Targets::new();
+    let params = candle_nn::ParamsAdamW {
+        lr: opts.lr,
+        weight_decay: opts.weight_decay,
+        ..Default::default()
+    };
+    let mut opt = candle_nn::AdamW::new(varmap.all_vars(), params)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
+    let start = Instant::now();
+    let mut val_history = Vec::new();
+    let mut last_loss = f32::NAN;
+    let mut step = 0;
+    let validate = || -> Result<f32> {
+        let mut sum = 0.0;
+        let n = val_pairs.len().min(opts.val_pairs.max(1));
+        for (i, &(r, k, k2)) in val_pairs.iter().take(n).enumerate() {
+            let b = pair_batch_with(
+                &targets,
+                &roots[r],
+                k,
+                k2,
+                sizes,
+                opts.seed.wrapping_add(i as u64),
+                // The released augmentation whatever the run's, so validation losses compare across runs.
+                Augment::RELEASED,
+            )?;
+            sum += model.loss(&b)?.0.to_scalar::<f32>()?;
+        }
+        Ok(sum / n as f32)
+    };
+    while step < opts.steps {
+        if opts
+            .minutes
+            .is_some_and(|m| start.elapsed().as_secs_f64() > m * 60.0)
+        {
+            break;
+        }
+        let mut batch = PairBatch::default();
+        for _ in 0..opts.batch_size.max(1) {
+            let (r, k, k2) = train_pairs[rng.random_range(0..train_pairs.len())];
+            batch.extend(pair_batch_with(
+                &targets,
+                &roots[r],
+                k,
+                k2,
+                sizes,
+                rng.random(),
+                opts.augment,
+            )?);
+        }
+        let lr = learning_rate(step, opts.steps, opts.lr, opts.warmup_steps);
+        opt.set_learning_rate(lr);
+        let (loss, terms) = model.loss(&batch)?;
+        last_loss = loss.to_scalar::<f32>()?;
+        if !last_loss.is_finite() {
+            return Err(Error::invalid(format!(
+                "training diverged at step {step}: loss {last_loss}"
+            )));
+        }
+        opt.backward_step(&loss)?;
+        step += 1;
+        let val_loss =
+            if !val_pairs.is_empty() && (step % opts.val_every.max(1) == 0 || step == opts.steps) {
+                let v = validate()?;
+                val_history.push((step, v));
+                Some(v)
+            } else {
+                None
+            };
+        progress(&Progress {
+            step,
+            steps: opts.steps,
+            loss: last_loss,
+            terms,
+            lr,
+            val_loss,
+            elapsed_s: start.elapsed().as_secs_f64(),
+        });
+    }
+    if val_history.last().is_none_or(|&(s, _)| s != step) && !val_pairs.is_empty() {
+        val_history.push((step, validate()?));
+    }
+    Ok(TrainReport {
+        steps: step,
+        wall_seconds: start.elapsed().as_secs_f64(),
+        train_pairs: train_pairs.len(),
+        val_pairs: val_pairs.len(),
+        val_from_split,
+        final_train_loss: last_loss,
+        val_history,
+        options: opts.clone(),
+    })
+}

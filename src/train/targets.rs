@@ -1,0 +1,115 @@
+//! Training targets beyond the pair's own points, built in one place for every model, by the trainer, never
+//! inside a model's forward: GarmentNets' winding-number queries ([`volume_targets`], from the instance's
+//! winding-number volume, which `Dataset::winding_volume` reads or computes and caches) and GaPT-DAR's
+//! ground-truth planes ([`Targets::planes`], the plane of least lost area, cached per frame and per instance).
+//! What a pair needs is said by the model's [`crate::contracts::PairSizes`].
+
+use std::collections::HashMap;
+use std::sync::Mutex;
+
+use crate::contracts::{PairPlanes, PlaneSearch, PlaneTarget, VolumeSampling};
+use crate::data::sample::SurfaceSamples;
+use crate::geom::gt_plane::{gt_plane, GtPlaneOptions};
+use crate::geom::plane::Plane;
+use crate::geom::{rotate_y, TriMesh};
+use crate::{Error, Result};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// `s.count` volume queries for one frame (seeded) and their winding numbers from `volume`.
+pub fn volume_targets(
+    s: &VolumeSampling,
+    mesh: &crate::data::Mesh,
+    volume: &crate::data::WindingVolume,
+    seed: u64,
+) -> Result<(Vec<[f32; 3]>, Vec<f32>)> {
+    use rand_distr::{Distribution, Normal};
+    let near =
+        ((s.count as f32 * s.near_surface_fraction.clamp(0.0, 1.0)).round() as usize).min(s.count);
+    let mut r = ChaCha8Rng::seed_from_u64(seed);
+    let mut q: Vec<[f32; 3]> = Vec::with_capacity(s.count);
+    if near > 0 {
+        let normal = Normal::new(0.0f32, s.near_surface_sigma.max(0.0))
+            .map_err(|e| Error::Config(format!("near-surface sigma: {e}")))?;
+        let on = SurfaceSamples::new(&mesh.nocs_verts, &mesh.faces, near, seed.wrapping_add(1))?
+            .eval(&mesh.nocs_verts);
+        q.extend(
+            on.into_iter()
+                .map(|p| p.map(|x| (x + normal.sample(&mut r)).clamp(0.0, 1.0))),
+        );
+    }
+    while q.len() < s.count {
+        q.push([r.random::<f32>(), r.random::<f32>(), r.random::<f32>()]);
+    }
+    let wnf = q.iter().map(|&p| volume.sample(p)).collect();
+    Ok((q, wnf))
+}
+
+/// The trainer's target builder: caches the GT planes across pairs (a plane search costs tens of milliseconds per
+/// mesh; frames repeat across steps and the rest mesh is one per instance).
+#[derive(Debug, Default)]
+pub struct Targets {
+    planes: Mutex<HashMap<String, Plane>>,
+}
+
+impl Targets {
+    /// An empty cache.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// The GT planes of frame `key`, whose complete mesh (as stored, task space and NOCS) is `mesh`: the
+    /// task-space plane turned by the pair's augmentation `y_rotation` (radians about Y), and the rest plane.
+    /// Cached: the observed plane by frame key, the rest plane by video (the key without its frame number; the
+    /// rest mesh is fixed per instance).
+    pub fn planes(
+        &self,
+        key: &str,
+        mesh: &crate::data::Mesh,
+        search: &PlaneSearch,
+        y_rotation: f32,
+    ) -> Result<PairPlanes> {
+        let opts = GtPlaneOptions {
+            candidates: search.candidates,
+            resolution: search.resolution,
+        };
+        let video_key = format!("rest:{}", key.rsplit_once('_').map_or(key, |k| k.0));
+        let observed = self.plane(key, &mesh.verts, &mesh.faces, &opts)?;
+        let rest = self.plane(&video_key, &mesh.nocs_verts, &mesh.faces, &opts)?;
+        let turned = Plane::new(
+            rotate_y(&[observed.normal()], y_rotation)[0],
+            rotate_y(&[observed.pivot()], y_rotation)[0],
+        )?;
+        let target = |p: &Plane| PlaneTarget {
+            normal: p.normal(),
+            pivot: p.pivot(),
+        };
+        Ok(PairPlanes {
+            observed: target(&turned),
+            rest: target(&rest),
+        })
+    }
+
+    fn plane(
+        &self,
+        key: &str,
+        verts: &[[f32; 3]],
+        faces: &[[u32; 3]],
+        opts: &GtPlaneOptions,
+    ) -> Result<Plane> {
+        let poisoned = || Error::invalid("GT plane cache poisoned");
+        if let Some(p) = self.planes.lock().map_err(|_| poisoned())?.get(key) {
+            return Ok(*p);
+        }
+        let mesh = TriMesh {
+            verts: verts.to_vec(),
+            faces: faces.to_vec(),
+        };
+        let p = gt_plane(&mesh, opts)?.plane;
+        self.planes
+            .lock()
+            .map_err(|_| poisoned())?
+            .insert(key.to_string(), p);
+        Ok(p)
+    }
+}

@@ -11,14 +11,17 @@
 //! setting) and `out/eval/results.md` (the paper's Table 1 layout, and Table 4 when several noise levels or
 //! frame-keep ratios are given).
 
+mod common;
+
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
-use clap::Parser;
+use clap::{Parser, ValueEnum};
+use common::{CategoryArg, TaskArg};
 use gaptdar::contracts::PoseTracker;
 use gaptdar::data::{Category, Dataset, Split, Task};
 use gaptdar::metrics::Report;
 use gaptdar::models::gaptdar::{Deformation, GaptDar, Projection};
-use gaptdar::models::load_tracker;
+use gaptdar::models::load_tracker_with;
 use gaptdar::track::{track_video, GtCorrespondence, TrackOptions};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{json, Value};
@@ -35,14 +38,14 @@ struct Args {
     models: Vec<String>,
     /// Categories to generate test videos for (without --data).
     #[arg(long, value_delimiter = ',', default_value = "shirt")]
-    categories: Vec<String>,
+    categories: Vec<CategoryArg>,
     /// Tasks to generate test videos for (without --data), or the task of every --data root.
     #[arg(
         long = "task",
         value_delimiter = ',',
         default_value = "folding,flattening"
     )]
-    tasks: Vec<String>,
+    tasks: Vec<TaskArg>,
     /// VR-Folding-layout category roots to evaluate instead of generated data (repeatable).
     #[arg(long)]
     data: Vec<PathBuf>,
@@ -64,12 +67,30 @@ struct Args {
     /// GaPT-DAR ablation on each gaptdar checkpoint: `projection` (voting, svd, xoz; paper Table 2) or
     /// `deformation` (tps2d, direct3d; Fig. 4). Other models are evaluated once.
     #[arg(long)]
-    ablation: Option<String>,
+    ablation: Option<Ablation>,
     /// Score against exact correspondences instead of the nearest-GT-NOCS protocol.
     #[arg(long)]
     exact_gt: bool,
     #[arg(long, default_value = "out/eval")]
     out: PathBuf,
+    /// Override every checkpoint's inference options, a JSON object (e.g. '{"soft_decode_window": 63}').
+    #[arg(long)]
+    inference: Option<String>,
+    /// Evaluate on the CPU even when built with CUDA.
+    #[arg(long)]
+    cpu: bool,
+    /// Record the library's spans to trace-*.json (chrome://tracing, Perfetto).
+    #[arg(long)]
+    tracing: bool,
+}
+
+/// GaPT-DAR's ablations (each arm is the same checkpoint with other inference switches).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum Ablation {
+    /// Voting, SVD and xOz planes (paper Table 2).
+    Projection,
+    /// TPS in 2D vs direct 3D regression (paper Fig. 4).
+    Deformation,
 }
 
 /// A root to evaluate and what it holds.
@@ -82,7 +103,7 @@ struct Root {
 fn roots(args: &Args) -> Result<Vec<Root>> {
     let mut out = Vec::new();
     if !args.data.is_empty() {
-        let task: Task = args.tasks.first().context("--task")?.parse()?;
+        let task: Task = args.tasks.first().context("--task")?.0;
         for p in &args.data {
             let ds = Dataset::open(p).with_context(|| format!("opening {}", p.display()))?;
             let category = ds
@@ -97,9 +118,9 @@ fn roots(args: &Args) -> Result<Vec<Root>> {
         return Ok(out);
     }
     for c in &args.categories {
-        let category: Category = c.parse()?;
+        let category: Category = c.0;
         for t in &args.tasks {
-            let task: Task = t.parse()?;
+            let task: Task = t.0;
             let dir = args
                 .out
                 .join("data")
@@ -131,99 +152,23 @@ fn roots(args: &Args) -> Result<Vec<Root>> {
 
 fn main() -> Result<()> {
     let args = Args::parse();
-    let device = Device::Cpu;
+    let _trace = common::tracing(args.tracing);
+    let device = common::device(args.cpu)?;
+    let overrides = common::inference_overrides(args.inference.as_deref())?;
     let roots = roots(&args)?;
-    let mut rows: Vec<Value> = Vec::new();
     let mut variants: Vec<Variant> = Vec::new();
     for name in &args.models {
-        variants.extend(variants_of(name, args.ablation.as_deref(), &device)?);
+        variants.extend(variants_of(name, args.ablation, &device, &overrides)?);
     }
-    for Variant {
-        name,
-        projection,
-        deformation,
-        mut tracker,
-    } in variants
-    {
-        let name = &name;
+    let mut rows: Vec<Value> = Vec::new();
+    for mut variant in variants {
+        eprintln!("model: {} ({})", variant.tracker.name(), variant.name);
         // GarmentNets' marching-cubes surface, scored beside the protocol metrics (no-op for the trackers).
-        tracker.set_surface_extraction(!args.no_surfaces);
+        variant.tracker.set_surface_extraction(!args.no_surfaces);
         for root in &roots {
-            // Generated roots are all test data; real roots use their test split.
-            let videos = if args.data.is_empty() {
-                root.ds.videos().iter().collect::<Vec<_>>()
-            } else {
-                root.ds.split_videos(Split::Test)
-            };
-            if videos.is_empty() {
-                bail!("{}: no test videos", root.ds.root().display());
-            }
             for &noise in &args.noise {
                 for &keep in &args.frame_keep {
-                    let mut opts = TrackOptions {
-                        noise_level: noise,
-                        frame_keep: keep,
-                        max_refine_mesh_step: usize::from(noise > 0),
-                        gt: if args.exact_gt {
-                            GtCorrespondence::Exact
-                        } else {
-                            GtCorrespondence::NearestNocs
-                        },
-                        seed: args.seed,
-                        ..TrackOptions::default()
-                    };
-                    if let Some(s) = tracker.sizes() {
-                        opts = opts.with_sizes(s);
-                    } else {
-                        opts.num_points = 1000;
-                        opts.num_mesh_queries = 2000;
-                        opts.voxel_size = 0.005;
-                    }
-                    let bar = ProgressBar::new(videos.len() as u64);
-                    bar.set_style(ProgressStyle::with_template(
-                        "{prefix} [{bar:25}] {pos}/{len} videos {elapsed_precise}",
-                    )?);
-                    bar.set_prefix(format!(
-                        "{name} {} {} noise {noise} keep {keep}",
-                        root.category.slug(),
-                        root.task
-                    ));
-                    let mut records = Vec::new();
-                    let mut used = 0;
-                    for v in &videos {
-                        match track_video(&root.ds, v, tracker.as_mut(), &opts) {
-                            Ok(run) => {
-                                records.extend(run.records);
-                                used += 1;
-                            }
-                            Err(e) => bar.println(format!("skipping video {}: {e}", v.video_id)),
-                        }
-                        bar.inc(1);
-                    }
-                    bar.finish_and_clear();
-                    if records.is_empty() {
-                        bail!(
-                            "{name}: no video of {} could be tracked",
-                            root.ds.root().display()
-                        );
-                    }
-                    let s = Report::new(records).summary;
-                    let mut row = json!({
-                        "model": name,
-                        "category": root.category.slug(),
-                        "task": root.task.to_string(),
-                        "videos": used,
-                        "frames": s.frames,
-                        "projection": projection,
-                        "deformation": deformation,
-                        "noise": noise,
-                        "frame_keep": keep,
-                        "gt": opts.gt,
-                    });
-                    if let Value::Object(m) = &mut row {
-                        m.extend(s.metric_fields());
-                    }
-                    rows.push(row);
+                    rows.push(evaluate(&args, &mut variant, root, noise, keep)?);
                 }
             }
         }
@@ -240,6 +185,96 @@ fn main() -> Result<()> {
     Ok(())
 }
 
+/// The tracking options of one setting, at the tracker's sizes (the baseline tracks at the tiny presets').
+fn options(args: &Args, tracker: &dyn PoseTracker, noise: u32, keep: f64) -> TrackOptions {
+    let mut opts = TrackOptions {
+        noise_level: noise,
+        frame_keep: keep,
+        max_refine_mesh_step: usize::from(noise > 0),
+        gt: if args.exact_gt {
+            GtCorrespondence::Exact
+        } else {
+            GtCorrespondence::NearestNocs
+        },
+        seed: args.seed,
+        ..TrackOptions::default()
+    };
+    if let Some(s) = tracker.sizes() {
+        opts = opts.with_sizes(s);
+    } else {
+        opts.num_points = 1000;
+        opts.num_mesh_queries = 2000;
+        opts.voxel_size = 0.005;
+    }
+    opts
+}
+
+/// One row of results.json: `variant` on the test videos of `root` at one noise level and frame-keep ratio.
+fn evaluate(
+    args: &Args,
+    variant: &mut Variant,
+    root: &Root,
+    noise: u32,
+    keep: f64,
+) -> Result<Value> {
+    let name = &variant.name;
+    // Generated roots are all test data; real roots use their test split.
+    let videos = if args.data.is_empty() {
+        root.ds.videos().iter().collect::<Vec<_>>()
+    } else {
+        root.ds.split_videos(Split::Test)
+    };
+    if videos.is_empty() {
+        bail!("{}: no test videos", root.ds.root().display());
+    }
+    let opts = options(args, variant.tracker.as_ref(), noise, keep);
+    let bar = ProgressBar::new(videos.len() as u64);
+    bar.set_style(ProgressStyle::with_template(
+        "{prefix} [{bar:25}] {pos}/{len} videos {elapsed_precise}",
+    )?);
+    bar.set_prefix(format!(
+        "{name} {} {} noise {noise} keep {keep}",
+        root.category.slug(),
+        root.task
+    ));
+    let mut records = Vec::new();
+    let mut used = 0;
+    for v in &videos {
+        match track_video(&root.ds, v, variant.tracker.as_mut(), &opts) {
+            Ok(run) => {
+                records.extend(run.records);
+                used += 1;
+            }
+            Err(e) => bar.println(format!("skipping video {}: {e}", v.video_id)),
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    if records.is_empty() {
+        bail!(
+            "{name}: no video of {} could be tracked",
+            root.ds.root().display()
+        );
+    }
+    let s = Report::new(records).summary;
+    let mut row = json!({
+        "model": name,
+        "category": root.category.slug(),
+        "task": root.task.to_string(),
+        "videos": used,
+        "frames": s.frames,
+        "projection": variant.projection,
+        "deformation": variant.deformation,
+        "noise": noise,
+        "frame_keep": keep,
+        "gt": opts.gt,
+    });
+    if let Value::Object(m) = &mut row {
+        m.extend(s.metric_fields());
+    }
+    Ok(row)
+}
+
 /// One tracker to evaluate, with its ablation switches (GaPT-DAR only).
 struct Variant {
     name: String,
@@ -248,35 +283,45 @@ struct Variant {
     tracker: Box<dyn PoseTracker>,
 }
 
-fn variants_of(name: &str, ablation: Option<&str>, device: &Device) -> Result<Vec<Variant>> {
-    let is_gaptdar = name != "nn-propagation"
-        && gaptdar::hub::resolve(name)
-            .and_then(|c| c.model_name())
-            .is_ok_and(|m| m == gaptdar::models::gaptdar::MODEL_NAME);
-    if !is_gaptdar {
+fn variants_of(
+    name: &str,
+    ablation: Option<Ablation>,
+    device: &Device,
+    overrides: &Value,
+) -> Result<Vec<Variant>> {
+    let gaptdar_ckpt = (name != gaptdar::models::NN_PROPAGATION)
+        .then(|| gaptdar::hub::resolve(name))
+        .transpose()
+        .ok()
+        .flatten()
+        .filter(|c| {
+            c.model_name()
+                .is_ok_and(|m| m == gaptdar::models::gaptdar::MODEL_NAME)
+        });
+    let Some(ckpt) = gaptdar_ckpt else {
         return Ok(vec![Variant {
             name: name.into(),
             projection: None,
             deformation: None,
-            tracker: load_tracker(name, device).with_context(|| format!("model {name}"))?,
+            tracker: load_tracker_with(name, device, overrides)
+                .with_context(|| format!("model {name}"))?,
         }]);
-    }
-    let base = GaptDar::from_pretrained(name, device)?;
+    };
+    let base: GaptDar = gaptdar::hub::load_checkpoint(&ckpt, device, overrides, GaptDar::new)?;
     let (p0, d0) = (
         base.config().inference.projection,
         base.config().inference.deformation,
     );
     let arms: Vec<(Projection, Deformation)> = match ablation {
         None => vec![(p0, d0)],
-        Some("projection") => [Projection::Voting, Projection::Svd, Projection::Xoz]
+        Some(Ablation::Projection) => [Projection::Voting, Projection::Svd, Projection::Xoz]
             .into_iter()
             .map(|p| (p, d0))
             .collect(),
-        Some("deformation") => [Deformation::Tps2d, Deformation::Direct3d]
+        Some(Ablation::Deformation) => [Deformation::Tps2d, Deformation::Direct3d]
             .into_iter()
             .map(|d| (p0, d))
             .collect(),
-        Some(a) => bail!("unknown ablation {a:?} (projection or deformation)"),
     };
     Ok(arms
         .into_iter()

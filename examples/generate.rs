@@ -10,8 +10,11 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
+mod common;
+
 use anyhow::{Context, Result};
 use clap::Parser;
+use common::{CategoryArg, TaskArg};
 use gaptdar::data::{Category, Task};
 use gaptdar::synth::{self, garment::Garment, GenConfig};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -20,12 +23,12 @@ use rayon::prelude::*;
 #[derive(Parser, Debug)]
 #[command(about = "Generate VR-Folding-like synthetic garment videos")]
 struct Args {
-    /// shirt | pants | top | skirt (dataset names Tshirt, Trousers, … also accepted)
+    /// Garment category (dataset names Tshirt, Trousers, … also accepted).
     #[arg(long)]
-    category: String,
-    /// folding | flattening
+    category: CategoryArg,
+    /// Manipulation task.
     #[arg(long, default_value = "folding")]
-    task: String,
+    task: TaskArg,
     /// Number of videos.
     #[arg(long, default_value_t = 4)]
     videos: u32,
@@ -78,8 +81,7 @@ struct Args {
 
 fn main() -> Result<()> {
     let args = Args::parse();
-    let category: Category = args.category.parse().context("--category")?;
-    let task: Task = args.task.parse().context("--task")?;
+    let (category, task): (Category, Task) = (args.category.0, args.task.0);
     if args.threads > 0 {
         rayon::ThreadPoolBuilder::new()
             .num_threads(args.threads)

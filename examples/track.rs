@@ -9,28 +9,33 @@
 //! cargo run --release --example track -- --data vr_folding_dataset.zarr/Tshirt --video 000012 --noise 1
 //! ```
 
+mod common;
+
 use anyhow::{Context, Result};
-use candle_core::Device;
 use clap::Parser;
+use common::{CategoryArg, ModelArg, TaskArg};
+use gaptdar::contracts::PoseTracker;
 use gaptdar::data::{Category, Dataset, Task};
-use gaptdar::models::load_tracker;
-use gaptdar::track::{track_video, GtCorrespondence, TrackOptions};
+use gaptdar::models::{load_tracker_with, ModelKind};
+use gaptdar::track::{track_video, GtCorrespondence, TrackOptions, TrackRun};
 use gaptdar::viz;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 #[derive(Parser)]
 #[command(about = "Track a garment video with a gaptdar checkpoint")]
 struct Args {
-    /// Model: garmenttracking, gaptdar, garmentnets, or nn-propagation (the non-learned baseline, no checkpoint).
+    /// Model (nn-propagation: the non-learned baseline, no checkpoint).
     #[arg(long, default_value = "garmenttracking")]
-    model: String,
+    model: ModelArg,
     /// Checkpoint name or folder (default: <model>-<category>).
     #[arg(long)]
     checkpoint: Option<String>,
+    /// Garment category of the generated video and of the default checkpoint.
     #[arg(long, default_value = "shirt")]
-    category: String,
+    category: CategoryArg,
+    /// Task of the generated video.
     #[arg(long, default_value = "folding")]
-    task: String,
+    task: TaskArg,
     /// Read this VR-Folding category root instead of generating a video.
     #[arg(long)]
     data: Option<PathBuf>,
@@ -59,55 +64,36 @@ struct Args {
     /// Run on the CPU even when built with CUDA.
     #[arg(long)]
     cpu: bool,
-}
-
-fn device(cpu: bool) -> Result<Device> {
-    if cpu {
-        return Ok(Device::Cpu);
-    }
-    Ok(Device::cuda_if_available(0)?)
+    /// Override the checkpoint's inference options, a JSON object (e.g. '{"soft_decode_window": 63}' or, for
+    /// GaPT-DAR, '{"projection": "svd"}'); config.json's "inference" lists them.
+    #[arg(long)]
+    inference: Option<String>,
+    /// Record the library's spans to trace-*.json (chrome://tracing, Perfetto).
+    #[arg(long)]
+    tracing: bool,
 }
 
 fn main() -> Result<()> {
     let args = Args::parse();
+    let _trace = common::tracing(args.tracing);
     let t0 = std::time::Instant::now();
-    let category: Category = args.category.parse()?;
-    let task: Task = args.task.parse()?;
-    let dev = device(args.cpu)?;
-    let name = match (&args.checkpoint, args.model.as_str()) {
+    let (category, task) = (args.category.0, args.task.0);
+    let dev = common::device(args.cpu)?;
+    let name = match (&args.checkpoint, args.model.0) {
         (Some(c), _) => c.clone(),
-        (None, "nn-propagation") => "nn-propagation".into(),
+        (None, ModelKind::NnPropagation) => ModelKind::NnPropagation.name().into(),
         (None, m) => format!("{m}-{}", category.slug()),
     };
-    let mut model = load_tracker(&name, &dev).with_context(|| {
+    let overrides = common::inference_overrides(args.inference.as_deref())?;
+    let mut model = load_tracker_with(&name, &dev, &overrides).with_context(|| {
         format!(
             "loading {name}; train a checkpoint with `cargo run --release --example train -- --model {} --preset tiny --data ROOT --out my-checkpoint` and pass `--checkpoint my-checkpoint`",
             args.model
         )
     })?;
+    eprintln!("model: {} ({name})", model.name());
     std::fs::create_dir_all(&args.out)?;
-
-    // The video: from --data, or generated now (a seed the training data never used).
-    let generated;
-    let ds = match &args.data {
-        Some(root) => Dataset::open(root)?,
-        None => {
-            let mut g = gaptdar::synth::GenConfig::new(category, task);
-            g.frames = args.frames;
-            g.seed = args.seed;
-            let video = gaptdar::synth::generate_video(&g, 0, None)?;
-            generated = args.out.join("data").join(category.dataset_name());
-            if generated.exists() {
-                std::fs::remove_dir_all(&generated)?;
-            }
-            gaptdar::synth::output::write_root(&generated, category, &[video])?;
-            println!(
-                "generated a {task} video of an unseen {category} ({} frames, seed {})",
-                args.frames, args.seed
-            );
-            Dataset::open(&generated)?
-        }
-    };
+    let ds = dataset(&args, category, task)?;
     let video = match &args.video {
         Some(id) => ds
             .videos()
@@ -144,8 +130,47 @@ fn main() -> Result<()> {
     // Models that reconstruct a surface (GarmentNets' marching cubes) draw it in a fourth panel.
     model.set_surface_extraction(!args.no_surface);
     let run = track_video(&ds, video, model.as_mut(), &opts)?;
-    let report = run.report();
+    report(&run, model.as_ref(), &name, category, task, &args.out)?;
+    draw(&run, &args.out)?;
+    println!(
+        "wrote {}/{{metrics.json, frame_*.png, contact_sheet.png, pred_*.ply}} (panels: input coloured by predicted NOCS | predicted complete garment | ground truth [| GaPT-DAR's plane view] [| GarmentNets' reconstructed surface, also surface_*.ply]) in {:.1} s",
+        args.out.display(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
 
+/// The video's root: `--data`, or one video generated now into `<out>/data` (a seed the training data never used).
+fn dataset(args: &Args, category: Category, task: Task) -> Result<Dataset> {
+    if let Some(root) = &args.data {
+        return Ok(Dataset::open(root)?);
+    }
+    let mut g = gaptdar::synth::GenConfig::new(category, task);
+    g.frames = args.frames;
+    g.seed = args.seed;
+    let video = gaptdar::synth::generate_video(&g, 0, None)?;
+    let generated = args.out.join("data").join(category.dataset_name());
+    if generated.exists() {
+        std::fs::remove_dir_all(&generated)?;
+    }
+    gaptdar::synth::output::write_root(&generated, category, &[video])?;
+    println!(
+        "generated a {task} video of an unseen {category} ({} frames, seed {})",
+        args.frames, args.seed
+    );
+    Ok(Dataset::open(&generated)?)
+}
+
+/// The per-frame table and summary on stdout, and `metrics.json`.
+fn report(
+    run: &TrackRun,
+    model: &dyn PoseTracker,
+    checkpoint: &str,
+    category: Category,
+    task: Task,
+    out: &Path,
+) -> Result<()> {
+    let report = run.report();
     println!(
         "{:<28} {:>9} {:>11} {:>10}",
         "frame", "D_nocs cm", "D_chamf cm", "D_corr cm"
@@ -181,7 +206,7 @@ fn main() -> Result<()> {
     }
     let mut metrics = serde_json::json!({
         "model": model.name(),
-        "checkpoint": name,
+        "checkpoint": checkpoint,
         "category": category.slug(),
         "task": task.to_string(),
         "video": run.video_id,
@@ -195,10 +220,14 @@ fn main() -> Result<()> {
         m.extend(s.metric_fields());
     }
     std::fs::write(
-        args.out.join("metrics.json"),
+        out.join("metrics.json"),
         serde_json::to_string_pretty(&metrics)? + "\n",
     )?;
+    Ok(())
+}
 
+/// A PNG per frame (and the model-specific panels), the contact sheet, PLY predictions and surfaces.
+fn draw(run: &TrackRun, out: &Path) -> Result<()> {
     // One camera for the whole video, framed on the first frame's GT.
     let cam = viz::overview_camera(&run.frames[0].gt_mesh_points)?;
     let mut panels = Vec::new();
@@ -210,17 +239,17 @@ fn main() -> Result<()> {
         if let Some(surface) = &f.prediction.surface {
             img = viz::beside(&img, &viz::surface_panel(surface, &cam));
             gaptdar::geom::io::write_ply_ascii(
-                &args.out.join(format!("surface_{i:03}.ply")),
+                &out.join(format!("surface_{i:03}.ply")),
                 &gaptdar::geom::TriMesh {
                     verts: surface.verts.clone(),
                     faces: surface.faces.clone(),
                 },
             )?;
         }
-        viz::save_png(&img, &args.out.join(format!("frame_{i:03}.png")))?;
+        viz::save_png(&img, &out.join(format!("frame_{i:03}.png")))?;
         let cols: Vec<[u8; 3]> = f.mesh_nocs.iter().map(|&n| viz::nocs_color(n)).collect();
         viz::write_ply_points(
-            &args.out.join(format!("pred_{i:03}.ply")),
+            &out.join(format!("pred_{i:03}.ply")),
             &f.prediction.mesh_points,
             &cols,
         )?;
@@ -228,12 +257,7 @@ fn main() -> Result<()> {
     }
     viz::save_png(
         &viz::contact_sheet(&panels, 6)?,
-        &args.out.join("contact_sheet.png"),
+        &out.join("contact_sheet.png"),
     )?;
-    println!(
-        "wrote {}/{{metrics.json, frame_*.png, contact_sheet.png, pred_*.ply}} (panels: input coloured by predicted NOCS | predicted complete garment | ground truth [| GaPT-DAR's plane view] [| GarmentNets' reconstructed surface, also surface_*.ply]) in {:.1} s",
-        args.out.display(),
-        t0.elapsed().as_secs_f64()
-    );
     Ok(())
 }

@@ -7,21 +7,26 @@
 //!     --data data/shirt-folding.zarr/Tshirt --minutes 30 --out checkpoints/garmenttracking-shirt
 //! ```
 
+mod common;
+
 use anyhow::{bail, Context, Result};
-use candle_core::{DType, Device};
+use candle_core::DType;
 use candle_nn::{VarBuilder, VarMap};
 use clap::Parser;
-use gaptdar::contracts::PoseTracker;
-use gaptdar::contracts::Trainable;
+use common::{ModelArg, Preset};
+use gaptdar::contracts::{PoseTracker, Trainable};
 use gaptdar::data::{Dataset, Split};
+use gaptdar::hub::ModelConfig;
+use gaptdar::metrics::Summary;
 use gaptdar::models::fusion::FusionConfig;
 use gaptdar::models::gaptdar::GaptDar;
 use gaptdar::models::garmentnets::{GarmentNets, Stage};
 use gaptdar::models::garmenttracking::{Config, GarmentTracking};
+use gaptdar::models::ModelKind;
 use gaptdar::track::{track_video, GtCorrespondence, TrackOptions};
-use gaptdar::train::{model_card, train, Augment, CardInfo, TrainOptions};
+use gaptdar::train::{model_card, train, Augment, CardInfo, TrainOptions, TrainReport};
 use indicatif::{ProgressBar, ProgressStyle};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 #[derive(Parser)]
 #[command(
@@ -30,10 +35,10 @@ use std::path::PathBuf;
 struct Args {
     /// Model to train.
     #[arg(long, default_value = "garmenttracking")]
-    model: String,
-    /// Config preset: tiny or paper.
+    model: ModelArg,
+    /// Config preset.
     #[arg(long, default_value = "tiny")]
-    preset: String,
+    preset: Preset,
     /// Start from this config.json instead of a preset (e.g. an ablation of one field); the model card then names
     /// the file as the preset.
     #[arg(long)]
@@ -96,13 +101,20 @@ struct Args {
     /// `--resume CKPT --only-stage volume` to continue stage 2 of a checkpoint.
     #[arg(long)]
     only_stage: Option<String>,
+    /// Train on the CPU even when built with CUDA.
+    #[arg(long)]
+    cpu: bool,
+    /// Record the library's spans to trace-*.json (chrome://tracing, Perfetto).
+    #[arg(long)]
+    tracing: bool,
 }
 
-/// What the trainer needs of a model of the zoo.
+/// What the trainer needs of a learned model of the zoo (`gaptdar::models::ModelKind` names them; the name is
+/// its config's `ModelConfig::MODEL`).
 trait Zoo: Trainable + PoseTracker + Clone + Sized {
-    type Cfg: gaptdar::hub::ModelConfig + PartialEq;
-    const NAME: &'static str = <Self::Cfg as gaptdar::hub::ModelConfig>::MODEL;
-    fn preset(name: &str) -> Result<Self::Cfg>;
+    type Cfg: ModelConfig + PartialEq;
+    const NAME: &'static str = <Self::Cfg as ModelConfig>::MODEL;
+    fn preset(preset: Preset) -> Self::Cfg;
     /// The fusion stage's settings, for the models that have one (the `--attention-*`/`--search-*` flags).
     fn fusion(_cfg: &mut Self::Cfg) -> Option<&mut FusionConfig> {
         None
@@ -115,18 +127,17 @@ trait Zoo: Trainable + PoseTracker + Clone + Sized {
     fn set_stage(&mut self, _i: usize) {}
 }
 
-fn preset_of<C>(name: &str, tiny: fn() -> C, paper: fn() -> C) -> Result<C> {
-    Ok(match name {
-        "tiny" => tiny(),
-        "paper" => paper(),
-        p => bail!("unknown preset {p:?} (tiny or paper)"),
-    })
+fn preset_of<C>(preset: Preset, tiny: fn() -> C, paper: fn() -> C) -> C {
+    match preset {
+        Preset::Tiny => tiny(),
+        Preset::Paper => paper(),
+    }
 }
 
 impl Zoo for GarmentTracking {
     type Cfg = Config;
-    fn preset(name: &str) -> Result<Config> {
-        preset_of(name, Config::tiny, Config::paper)
+    fn preset(preset: Preset) -> Config {
+        preset_of(preset, Config::tiny, Config::paper)
     }
     fn fusion(cfg: &mut Config) -> Option<&mut FusionConfig> {
         Some(&mut cfg.fusion)
@@ -138,8 +149,8 @@ impl Zoo for GarmentTracking {
 
 impl Zoo for GaptDar {
     type Cfg = gaptdar::models::gaptdar::Config;
-    fn preset(name: &str) -> Result<Self::Cfg> {
-        preset_of(name, Self::Cfg::tiny, Self::Cfg::paper)
+    fn preset(preset: Preset) -> Self::Cfg {
+        preset_of(preset, Self::Cfg::tiny, Self::Cfg::paper)
     }
     fn fusion(cfg: &mut Self::Cfg) -> Option<&mut FusionConfig> {
         Some(&mut cfg.fusion)
@@ -151,8 +162,8 @@ impl Zoo for GaptDar {
 
 impl Zoo for GarmentNets {
     type Cfg = gaptdar::models::garmentnets::Config;
-    fn preset(name: &str) -> Result<Self::Cfg> {
-        preset_of(name, Self::Cfg::tiny, Self::Cfg::paper)
+    fn preset(preset: Preset) -> Self::Cfg {
+        preset_of(preset, Self::Cfg::tiny, Self::Cfg::paper)
     }
     fn build(cfg: &Self::Cfg, vb: VarBuilder) -> gaptdar::Result<Self> {
         GarmentNets::new(cfg, vb)
@@ -172,13 +183,12 @@ impl Zoo for GarmentNets {
 
 fn main() -> Result<()> {
     let args = Args::parse();
-    match args.model.as_str() {
-        "garmenttracking" => run::<GarmentTracking>(args),
-        "gaptdar" => run::<GaptDar>(args),
-        "garmentnets" => run::<GarmentNets>(args),
-        m => {
-            bail!("unknown model {m:?} (available: garmenttracking, gaptdar, garmentnets)")
-        }
+    let _trace = common::tracing(args.tracing);
+    match args.model.0 {
+        ModelKind::GarmentTracking => run::<GarmentTracking>(args),
+        ModelKind::GaptDar => run::<GaptDar>(args),
+        ModelKind::GarmentNets => run::<GarmentNets>(args),
+        ModelKind::NnPropagation => bail!("nn-propagation is not trained (it has no weights)"),
     }
 }
 
@@ -192,38 +202,7 @@ fn run<M: Zoo>(args: Args) -> Result<()> {
             args.nocs_noise
         );
     }
-    let (mut cfg, preset) = match &args.config {
-        Some(p) => {
-            let text =
-                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-            let value: serde_json::Value = serde_json::from_str(&text)
-                .with_context(|| format!("{} is not JSON", p.display()))?;
-            let training = p.with_file_name("training.json");
-            let training = if p.file_name() == Some(std::ffi::OsStr::new("config.json"))
-                && training.is_file()
-            {
-                Some(serde_json::from_str(&std::fs::read_to_string(&training)?)?)
-            } else {
-                None
-            };
-            let cfg: M::Cfg =
-                gaptdar::hub::parse_config(value, training, &serde_json::Value::Null, p)
-                    .with_context(|| format!("{} is not a {} config", p.display(), M::NAME))?;
-            (cfg, format!("custom ({})", p.display()))
-        }
-        None => (M::preset(&args.preset)?, args.preset.clone()),
-    };
-    if args.attention_temperature.is_some() || args.search_nocs_prior.is_some() {
-        let Some(f) = M::fusion(&mut cfg) else {
-            bail!("{} has no fusion stage: --attention-temperature and --search-nocs-prior do not apply", M::NAME);
-        };
-        if let Some(t) = args.attention_temperature {
-            f.attention_temperature = t;
-        }
-        if let Some(p) = args.search_nocs_prior {
-            f.search_nocs_prior = p;
-        }
-    }
+    let (cfg, preset) = config::<M>(&args)?;
     let roots: Vec<Dataset> = args
         .data
         .iter()
@@ -238,7 +217,8 @@ fn run<M: Zoo>(args: Args) -> Result<()> {
             r.root().display()
         );
     }
-    let device = Device::Cpu;
+    let device = common::device(args.cpu)?;
+    eprintln!("model: {} (preset {preset})", M::NAME);
     let varmap = VarMap::new();
     let mut model = M::build(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &device))?;
     if let Some(r) = &args.resume {
@@ -252,6 +232,78 @@ fn run<M: Zoo>(args: Args) -> Result<()> {
         eprintln!("resumed from {}", ck.dir.display());
     }
     let parameters: usize = varmap.all_vars().iter().map(|v| v.elem_count()).sum();
+    let reports = train_stages(&args, &mut model, &varmap, &roots)?;
+    let mut report = reports[reports.len() - 1].1.clone();
+    report.steps = reports.iter().map(|r| r.1.steps).sum();
+    report.wall_seconds = reports.iter().map(|r| r.1.wall_seconds).sum();
+    let (summary, protocol) = measure(&args, &model, &roots)?;
+    let card = model_card(&CardInfo {
+        model: M::NAME,
+        preset: &preset,
+        category,
+        data: data_lines(&args, &roots),
+        command: &command_line(),
+        report: &report,
+        stages: if reports.len() > 1 {
+            reports.clone()
+        } else {
+            Vec::new()
+        },
+        parameters,
+        hardware: common::describe(&device),
+        metrics: summary.as_ref(),
+        metrics_protocol: protocol,
+    });
+    let ck = gaptdar::hub::save(&args.out, &cfg, &varmap, &card)?;
+    println!("{}", card);
+    println!("wrote {}", ck.dir.display());
+    Ok(())
+}
+
+/// The config to train: `--config FILE` (with a `training.json` beside a `config.json`) or the preset, with the
+/// fusion-stage overrides; and the preset's name for the model card.
+fn config<M: Zoo>(args: &Args) -> Result<(M::Cfg, String)> {
+    let (mut cfg, preset) = match &args.config {
+        Some(p) => (config_file::<M>(p)?, format!("custom ({})", p.display())),
+        None => (M::preset(args.preset), args.preset.to_string()),
+    };
+    if args.attention_temperature.is_some() || args.search_nocs_prior.is_some() {
+        let Some(f) = M::fusion(&mut cfg) else {
+            bail!("{} has no fusion stage: --attention-temperature and --search-nocs-prior do not apply", M::NAME);
+        };
+        if let Some(t) = args.attention_temperature {
+            f.attention_temperature = t;
+        }
+        if let Some(p) = args.search_nocs_prior {
+            f.search_nocs_prior = p;
+        }
+    }
+    Ok((cfg, preset))
+}
+
+/// A config file in either layout (flat, as older checkpoints, or split; `hub::parse_config`).
+fn config_file<M: Zoo>(p: &Path) -> Result<M::Cfg> {
+    let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+    let value: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{} is not JSON", p.display()))?;
+    let beside = p.with_file_name("training.json");
+    let training = if p.file_name() == Some(std::ffi::OsStr::new("config.json")) && beside.is_file()
+    {
+        Some(serde_json::from_str(&std::fs::read_to_string(&beside)?)?)
+    } else {
+        None
+    };
+    gaptdar::hub::parse_config(value, training, &serde_json::Value::Null, p)
+        .with_context(|| format!("{} is not a {} config", p.display(), M::NAME))
+}
+
+/// Runs the model's training stages in order (two for GarmentNets, sharing the budgets by `--stage1-share`).
+fn train_stages<M: Zoo>(
+    args: &Args,
+    model: &mut M,
+    varmap: &VarMap,
+    roots: &[Dataset],
+) -> Result<Vec<(String, TrainReport)>> {
     let stages = M::stages();
     if !(args.stage1_share > 0.0 && args.stage1_share < 1.0) && stages.len() > 1 {
         bail!(
@@ -296,45 +348,56 @@ fn run<M: Zoo>(args: Args) -> Result<()> {
                 stages.len()
             );
         }
-        let bar = ProgressBar::new(steps as u64);
-        bar.set_style(
-            ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} {msg}")?
-                .progress_chars("=> "),
-        );
-        let mut last_val = f32::NAN;
-        let report = train(&model, &varmap, &roots, &opts, |p| {
-            if let Some(v) = p.val_loss {
-                last_val = v;
-            }
-            if bar.is_hidden() && (p.step % 25 == 0 || p.val_loss.is_some()) {
-                // No terminal (a log file): one plain line now and then, with the loss terms.
-                let terms: Vec<String> =
-                    p.terms.iter().map(|(n, v)| format!("{n} {v:.4}")).collect();
-                eprintln!(
-                    "{stage} step {}/{} {:.0}s loss {:.4} ({}) val {:.4} lr {:.1e}",
-                    p.step,
-                    p.steps,
-                    p.elapsed_s,
-                    p.loss,
-                    terms.join(", "),
-                    last_val,
-                    p.lr
-                );
-            }
-            bar.set_position(p.step as u64);
-            bar.set_message(format!(
-                "loss {:.4} val {:.4} lr {:.1e}",
-                p.loss, last_val, p.lr
-            ));
-        })?;
-        bar.finish();
+        let report = train_with_progress(model, varmap, roots, &opts, stage)?;
         reports.push((stage.to_string(), report));
     }
-    let mut report = reports[reports.len() - 1].1.clone();
-    report.steps = reports.iter().map(|r| r.1.steps).sum();
-    report.wall_seconds = reports.iter().map(|r| r.1.wall_seconds).sum();
+    Ok(reports)
+}
 
-    // Metrics on the test split (the val split, or all videos, when the roots are too small to have one).
+/// One stage of training with a progress bar (plain lines with the loss terms when stderr is no terminal).
+fn train_with_progress<M: Zoo>(
+    model: &M,
+    varmap: &VarMap,
+    roots: &[Dataset],
+    opts: &TrainOptions,
+    stage: &str,
+) -> Result<TrainReport> {
+    let bar = ProgressBar::new(opts.steps as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} {msg}")?
+            .progress_chars("=> "),
+    );
+    let mut last_val = f32::NAN;
+    let report = train(model, varmap, roots, opts, |p| {
+        if let Some(v) = p.val_loss {
+            last_val = v;
+        }
+        if bar.is_hidden() && (p.step % 25 == 0 || p.val_loss.is_some()) {
+            // No terminal (a log file): one plain line now and then, with the loss terms.
+            let terms: Vec<String> = p.terms.iter().map(|(n, v)| format!("{n} {v:.4}")).collect();
+            eprintln!(
+                "{stage} step {}/{} {:.0}s loss {:.4} ({}) val {:.4} lr {:.1e}",
+                p.step,
+                p.steps,
+                p.elapsed_s,
+                p.loss,
+                terms.join(", "),
+                last_val,
+                p.lr
+            );
+        }
+        bar.set_position(p.step as u64);
+        bar.set_message(format!(
+            "loss {:.4} val {:.4} lr {:.1e}",
+            p.loss, last_val, p.lr
+        ));
+    })?;
+    bar.finish();
+    Ok(report)
+}
+
+/// The model card's metrics: tracking on the roots' test split (the val split where a root has none), and how.
+fn measure<M: Zoo>(args: &Args, model: &M, roots: &[Dataset]) -> Result<(Option<Summary>, String)> {
     let mut tracker = model.clone();
     tracker.set_surface_extraction(true);
     let sizes = tracker
@@ -349,7 +412,7 @@ fn run<M: Zoo>(args: Args) -> Result<()> {
     let mut split_used = "test";
     let mut videos_used = 0;
     if args.eval_videos > 0 {
-        for ds in &roots {
+        for ds in roots {
             let mut vids = ds.split_videos(Split::Test);
             if vids.is_empty() {
                 split_used = "val";
@@ -367,6 +430,15 @@ fn run<M: Zoo>(args: Args) -> Result<()> {
         }
     }
     let summary = (!records.is_empty()).then(|| gaptdar::metrics::Report::new(records).summary);
+    let protocol = format!(
+        "Tracked {videos_used} {split_used}-split video(s) from GT first-frame NOCS (noise 0), GarmentTracking's protocol (nearest GT NOCS sample), {} points, {} queries.",
+        sizes.num_points, sizes.num_mesh_queries
+    );
+    Ok((summary, protocol))
+}
+
+/// One model-card line per training root: path, provenance attrs, videos, frames, instances.
+fn data_lines(args: &Args, roots: &[Dataset]) -> Vec<String> {
     let mut data: Vec<String> = roots
         .iter()
         .map(|r| {
@@ -384,31 +456,17 @@ fn run<M: Zoo>(args: Args) -> Result<()> {
     if let Some(note) = &args.data_note {
         data.push(note.clone());
     }
+    data
+}
+
+/// This run's command line, as the model card records it.
+fn command_line() -> String {
     let command = std::env::args()
         .map(|a| if a.contains(' ') { format!("'{a}'") } else { a })
         .collect::<Vec<_>>()
         .join(" ");
-    let card = model_card(&CardInfo {
-        model: M::NAME,
-        preset: &preset,
-        category,
-        data,
-        command: &format!("cargo run --release --example train -- {}", command.split_once(' ').map_or("", |c| c.1)),
-        report: &report,
-        stages: if stages.len() > 1 { reports.clone() } else { Vec::new() },
-        parameters,
-        hardware: match rayon::current_num_threads() {
-            1 => "CPU, 1 thread".to_string(),
-            n => format!("CPU, {n} threads"),
-        },
-        metrics: summary.as_ref(),
-        metrics_protocol: format!(
-            "Tracked {videos_used} {split_used}-split video(s) from GT first-frame NOCS (noise 0), GarmentTracking's protocol (nearest GT NOCS sample), {} points, {} queries.",
-            sizes.num_points, sizes.num_mesh_queries
-        ),
-    });
-    let ck = gaptdar::hub::save(&args.out, &cfg, &varmap, &card)?;
-    println!("{}", card);
-    println!("wrote {}", ck.dir.display());
-    Ok(())
+    format!(
+        "cargo run --release --example train -- {}",
+        command.split_once(' ').map_or("", |c| c.1)
+    )
 }

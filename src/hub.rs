@@ -185,7 +185,23 @@ pub fn parse_config<C: ModelConfig>(
     }
     obj.insert("inference".into(), Value::Object(inf));
     obj.insert("training".into(), Value::Object(tr));
-    serde_json::from_value(value).map_err(|e| bad(e.to_string()))
+    let cfg: C = serde_json::from_value(value).map_err(|e| bad(e.to_string()))?;
+    // An override the model does not know (a typo) is an error, not silently ignored.
+    if let Value::Object(o) = inference {
+        let known = serde_json::to_value(&cfg)?
+            .get("inference")
+            .and_then(Value::as_object)
+            .map(|m| m.keys().cloned().collect::<Vec<_>>())
+            .unwrap_or_default();
+        if let Some(k) = o.keys().find(|k| !known.contains(k)) {
+            return Err(bad(format!(
+                "unknown inference option {k:?} for {} (known: {})",
+                C::MODEL,
+                known.join(", ")
+            )));
+        }
+    }
+    Ok(cfg)
 }
 
 /// The tensor names and shapes stored in a safetensors file.
@@ -262,8 +278,18 @@ pub fn load_model<C: ModelConfig, M>(
     device: &candle_core::Device,
     build: impl FnOnce(&C, candle_nn::VarBuilder) -> Result<M>,
 ) -> Result<M> {
-    let ckpt = resolve(name)?;
-    let cfg: C = ckpt.config()?;
+    load_checkpoint(&resolve(name)?, device, &serde_json::Value::Null, build)
+}
+
+/// [`load_model`] on a resolved checkpoint, with its inference options overridden by the keys of `inference`
+/// (a JSON object, or `Null`; [`Checkpoint::config_with`]).
+pub fn load_checkpoint<C: ModelConfig, M>(
+    ckpt: &Checkpoint,
+    device: &candle_core::Device,
+    inference: &serde_json::Value,
+    build: impl FnOnce(&C, candle_nn::VarBuilder) -> Result<M>,
+) -> Result<M> {
+    let cfg: C = ckpt.config_with(inference)?;
     let varmap = VarMap::new();
     let built = build(
         &cfg,

@@ -202,6 +202,7 @@ pub fn track_video(
     let mut out = Vec::with_capacity(frames.len() - 1);
     let mut records = Vec::with_capacity(frames.len() - 1);
     for (step, &fi) in frames.iter().enumerate().skip(1).map(|(s, f)| (s - 1, f)) {
+        let _span = tracing::info_span!("track.step", step).entered();
         let frame = ds.read_frame(fi)?;
         let fseed = vseed.wrapping_add(fi as u64 * 7919);
         let cur = sample_frame(

@@ -87,6 +87,19 @@ pub enum Task {
     Flattening,
 }
 
+impl Task {
+    /// Both tasks.
+    pub const ALL: [Task; 2] = [Task::Folding, Task::Flattening];
+
+    /// The lower-case name (`folding`, `flattening`), as parsed and printed.
+    pub fn name(self) -> &'static str {
+        match self {
+            Task::Folding => "folding",
+            Task::Flattening => "flattening",
+        }
+    }
+}
+
 impl FromStr for Task {
     type Err = Error;
     fn from_str(s: &str) -> Result<Self> {
@@ -102,9 +115,6 @@ impl FromStr for Task {
 
 impl fmt::Display for Task {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            Task::Folding => "folding",
-            Task::Flattening => "flattening",
-        })
+        f.write_str(self.name())
     }
 }

@@ -385,6 +385,7 @@ impl CanonicalNet {
         dev: &Device,
         train: bool,
     ) -> Result<(Tensor, Tensor)> {
+        let _span = tracing::info_span!("garmentnets.canonical").entered();
         let n = pos.len() / b;
         let mut x = Tensor::from_vec(
             rgb.iter().flatten().copied().collect::<Vec<f32>>(),
@@ -663,6 +664,7 @@ impl GarmentNets {
 
     /// The training loss of the current [`Stage`] on frame k+1 of each pair (GarmentNets sees one frame).
     pub fn forward_train(&self, x: &PairBatch) -> Result<Losses> {
+        let _span = tracing::info_span!("garmentnets.loss").entered();
         let b = x.batch_size;
         if b == 0 {
             return Err(Error::invalid("garmentnets: empty batch"));
@@ -725,6 +727,7 @@ impl GarmentNets {
         mesh_nocs: &[[f32; 3]],
         surface: bool,
     ) -> Result<InferenceOutput> {
+        let _span = tracing::info_span!("garmentnets.infer").entered();
         check_rows("mesh queries", mesh_nocs, mesh_nocs.len())?;
         let c = self.canonical(pos, rgb, 1, false)?;
         let nocs = to_rows(&decode_bins(&c.logits)?)?;
@@ -766,6 +769,7 @@ impl GarmentNets {
 
     /// Marching cubes on the decoded field, the optional hole filter, and the warp field at every vertex.
     fn surface(&self, volume: &Tensor, frames: &[LocalFrame]) -> Result<Surface> {
+        let _span = tracing::info_span!("garmentnets.surface").entered();
         let r = self.cfg.inference.surface_resolution;
         let field = self.decode_field(volume)?;
         let step = 1.0 / (r - 1) as f32;

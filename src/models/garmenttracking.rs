@@ -271,6 +271,7 @@ impl WarpField {
         dev: &Device,
         train: bool,
     ) -> Result<Tensor> {
+        let _span = tracing::info_span!("warp_field").entered();
         let d = cfg.volume_size;
         let n = point_nocs.len() / b;
         let batch: Vec<u32> = (0..point_nocs.len()).map(|i| (i / n) as u32).collect();
@@ -482,6 +483,7 @@ impl GarmentTracking {
 
     /// The training loss, stage 3 teacher-forced with GT point and mesh NOCS.
     pub fn forward_train(&self, x: &Batch) -> Result<Losses> {
+        let _span = tracing::info_span!("garmenttracking.loss").entered();
         check_batch(x, &self.cfg.fusion, true)?;
         let (x, _) = self.localise(x);
         let x = &x;

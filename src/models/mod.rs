@@ -15,12 +15,74 @@ use crate::contracts::PoseTracker;
 use crate::{Error, Result};
 use candle_core::Device;
 
-/// The models [`load_tracker`] knows, plus the non-learned baseline `nn-propagation`.
+/// The trackers of the zoo: the three learned models and the non-learned baseline.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum ModelKind {
+    /// GaPT-DAR (2024), [`gaptdar`].
+    GaptDar,
+    /// GarmentTracking (CVPR 2023), [`garmenttracking`].
+    GarmentTracking,
+    /// GarmentNets (ICCV 2021), [`garmentnets`].
+    GarmentNets,
+    /// Nearest-neighbour NOCS propagation, [`nn_propagation`] (no checkpoint).
+    NnPropagation,
+}
+
+impl ModelKind {
+    /// Every kind, in the order of the papers' tables.
+    pub const ALL: [ModelKind; 4] = [
+        ModelKind::GaptDar,
+        ModelKind::GarmentTracking,
+        ModelKind::GarmentNets,
+        ModelKind::NnPropagation,
+    ];
+
+    /// The name in `config.json`'s `"model"` field, checkpoint names (`<name>-<category>`) and reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            ModelKind::GaptDar => gaptdar::MODEL_NAME,
+            ModelKind::GarmentTracking => garmenttracking::MODEL_NAME,
+            ModelKind::GarmentNets => garmentnets::MODEL_NAME,
+            ModelKind::NnPropagation => NN_PROPAGATION,
+        }
+    }
+
+    /// Whether it is trained (has checkpoints).
+    pub fn is_learned(self) -> bool {
+        self != ModelKind::NnPropagation
+    }
+}
+
+impl std::fmt::Display for ModelKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for ModelKind {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        ModelKind::ALL
+            .into_iter()
+            .find(|k| k.name() == s)
+            .ok_or_else(|| {
+                Error::Config(format!(
+                    "unknown model {s:?} (known: {})",
+                    MODELS.join(", ")
+                ))
+            })
+    }
+}
+
+/// The name of the non-learned baseline.
+pub const NN_PROPAGATION: &str = "nn-propagation";
+
+/// The names of [`ModelKind::ALL`]: the models [`load_tracker`] knows, plus the non-learned baseline.
 pub const MODELS: &[&str] = &[
-    "gaptdar",
-    "garmenttracking",
-    "garmentnets",
-    "nn-propagation",
+    gaptdar::MODEL_NAME,
+    garmenttracking::MODEL_NAME,
+    garmentnets::MODEL_NAME,
+    NN_PROPAGATION,
 ];
 
 /// A tracker from a checkpoint name or path (`hub::resolve`), or the non-learned `nn-propagation` baseline.
@@ -32,26 +94,69 @@ pub const MODELS: &[&str] = &[
 /// # Ok::<(), gaptdar::Error>(())
 /// ```
 pub fn load_tracker(name: &str, device: &Device) -> Result<Box<dyn PoseTracker>> {
-    if name == "nn-propagation" {
+    load_tracker_with(name, device, &serde_json::Value::Null)
+}
+
+/// [`load_tracker`] with the checkpoint's inference options overridden by the keys of `inference` (a JSON
+/// object such as `{"soft_decode_window": 63}`, or `Null`); the weights do not depend on them.
+///
+/// ```
+/// use serde_json::json;
+/// let t = gaptdar::models::load_tracker_with("gaptdar-shirt", &candle_core::Device::Cpu, &json!({"projection": "svd"}))?;
+/// assert_eq!(t.name(), "gaptdar");
+/// // nn-propagation has no options; a mistyped one is an error, not ignored.
+/// assert!(gaptdar::models::load_tracker_with("nn-propagation", &candle_core::Device::Cpu, &json!({"x": 1})).is_err());
+/// assert!(gaptdar::models::load_tracker_with("gaptdar-shirt", &candle_core::Device::Cpu, &json!({"projection": "plane"})).is_err());
+/// assert!(gaptdar::models::load_tracker_with("gaptdar-shirt", &candle_core::Device::Cpu, &json!({"soft_decode_windw": 2})).is_err());
+/// # Ok::<(), gaptdar::Error>(())
+/// ```
+pub fn load_tracker_with(
+    name: &str,
+    device: &Device,
+    inference: &serde_json::Value,
+) -> Result<Box<dyn PoseTracker>> {
+    let no_overrides = match inference {
+        serde_json::Value::Null => true,
+        serde_json::Value::Object(o) => o.is_empty(),
+        _ => false,
+    };
+    if name == NN_PROPAGATION {
+        if !no_overrides {
+            return Err(Error::Config(format!(
+                "{NN_PROPAGATION} has no inference options (got {inference})"
+            )));
+        }
         return Ok(Box::new(NearestNeighborTracker));
     }
     let ckpt = crate::hub::resolve(name)?;
-    match ckpt.model_name()?.as_str() {
-        gaptdar::MODEL_NAME => Ok(Box::new(gaptdar::GaptDar::from_pretrained(
-            &ckpt.dir.to_string_lossy(),
-            device,
-        )?)),
-        garmentnets::MODEL_NAME => Ok(Box::new(garmentnets::GarmentNets::from_pretrained(
-            &ckpt.dir.to_string_lossy(),
-            device,
-        )?)),
-        garmenttracking::MODEL_NAME => Ok(Box::new(
-            garmenttracking::GarmentTracking::from_pretrained(&ckpt.dir.to_string_lossy(), device)?,
-        )),
-        other => Err(Error::Config(format!(
-            "{}: unknown model {other:?} (known: {})",
+    let model = ckpt.model_name()?;
+    let kind: ModelKind = model.parse().map_err(|_| {
+        Error::Config(format!(
+            "{}: unknown model {model:?} (known: {})",
             ckpt.config_path().display(),
             MODELS.join(", ")
-        ))),
-    }
+        ))
+    })?;
+    use crate::hub::load_checkpoint as load;
+    Ok(match kind {
+        ModelKind::GaptDar => Box::new(load(&ckpt, device, inference, gaptdar::GaptDar::new)?),
+        ModelKind::GarmentNets => Box::new(load(
+            &ckpt,
+            device,
+            inference,
+            garmentnets::GarmentNets::new,
+        )?),
+        ModelKind::GarmentTracking => Box::new(load(
+            &ckpt,
+            device,
+            inference,
+            garmenttracking::GarmentTracking::new,
+        )?),
+        ModelKind::NnPropagation => {
+            return Err(Error::Config(format!(
+                "{}: {NN_PROPAGATION} has no checkpoint",
+                ckpt.config_path().display()
+            )))
+        }
+    })
 }

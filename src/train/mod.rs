@@ -186,6 +186,7 @@ pub fn train(
         {
             break;
         }
+        let _span = tracing::info_span!("train.step", step).entered();
         let mut batch = PairBatch::default();
         for _ in 0..opts.batch_size.max(1) {
             let (r, k, k2) = train_pairs[rng.random_range(0..train_pairs.len())];
@@ -208,7 +209,7 @@ pub fn train(
                 "training diverged at step {step}: loss {last_loss}"
             )));
         }
-        opt.backward_step(&loss)?;
+        tracing::info_span!("train.backward").in_scope(|| opt.backward_step(&loss))?;
         step += 1;
         let val_loss =
             if !val_pairs.is_empty() && (step % opts.val_every.max(1) == 0 || step == opts.steps) {

@@ -379,6 +379,7 @@ impl FusionStage {
 
     /// Logits, refined logits, refined mesh NOCS and fused features of a checked batch.
     pub fn forward(&self, x: &Batch, train: bool) -> Result<Output> {
+        let _span = tracing::info_span!("fusion").entered();
         check_batch(x, &self.cfg, false)?;
         let (logits, features) = self.predictor.forward(&self.cfg, x, &self.device, train)?;
         let (refined_logits, refined_mesh_nocs) =

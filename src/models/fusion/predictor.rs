@@ -88,6 +88,7 @@ impl NocsPredictor {
         dev: &Device,
         train: bool,
     ) -> Result<(Tensor, Tensor)> {
+        let _span = tracing::info_span!("nocs_predictor").entered();
         let b = x.batch_size;
         let f1 = self.frame_features(cfg, &x.pos1, &x.rgb1, b, dev, train)?;
         let f2 = self.frame_features(cfg, &x.pos2, &x.rgb2, b, dev, train)?;

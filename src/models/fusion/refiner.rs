@@ -68,6 +68,7 @@ impl Refiner {
         dev: &Device,
         train: bool,
     ) -> Result<(Tensor, Tensor)> {
+        let _span = tracing::info_span!("refiner").entered();
         let (b, n, bins, _) = logits.dims4()?;
         let m = cfg.num_mesh_queries;
         let logits_d = logits.detach();

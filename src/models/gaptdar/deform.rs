@@ -27,6 +27,7 @@ impl GaptDar {
         queries: &Tensor,
         train: bool,
     ) -> Result<(Tensor, Tensor)> {
+        let _span = tracing::info_span!("gaptdar.votes").entered();
         let (n, m) = (pos2.dim(1)?, aligned.dim(1)?);
         let centred = |p: &Tensor, k: usize| -> Result<Tensor> {
             Ok((p - ops::expand_points(&ops::mean_points(p)?, k)?)?)
@@ -93,6 +94,7 @@ impl GaptDar {
         planes: (BatchPlanes, BatchPlanes),
         train: bool,
     ) -> Result<Deformed> {
+        let _span = tracing::info_span!("gaptdar.deform").entered();
         let (b, n, _) = pos2.dims3()?;
         let m = aligned.dim(1)?;
         if self.cfg.inference.deformation == Deformation::Direct3d {

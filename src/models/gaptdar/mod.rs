@@ -425,6 +425,7 @@ impl GaptDar {
     /// The training loss: fusion terms, voting terms of both streams against the GT planes, and — projected
     /// with the GT planes and teacher-forced with GT point and mesh NOCS — `L_GD`, `L_c`, `L_g`.
     pub fn forward_train(&self, x: &Batch) -> Result<Losses> {
+        let _span = tracing::info_span!("gaptdar.loss").entered();
         check_batch(x, &self.cfg.fusion, true)?;
         let b = x.batch_size;
         let (n, m) = (self.cfg.fusion.num_points, self.cfg.fusion.num_mesh_queries);
@@ -536,6 +537,7 @@ impl GaptDar {
 
     /// One inference step: fusion, predicted planes, deformation.
     pub fn infer(&self, x: &Batch, refine_mesh: bool) -> Result<InferenceOutput> {
+        let _span = tracing::info_span!("gaptdar.infer").entered();
         let out = self.fusion.forward(x, false)?;
         let b = x.batch_size;
         let dev = &self.device;

@@ -1,0 +1,138 @@
+//! What the examples share: the device choice, command-line values for the library's enums (models, categories,
+//! tasks, presets), `--tracing`, and inference overrides. Each example includes it with `mod common;`.
+
+#![allow(dead_code)] // each example uses a part
+
+use anyhow::{Context, Result};
+use candle_core::Device;
+use clap::builder::PossibleValue;
+use clap::ValueEnum;
+use gaptdar::data::{Category, Task};
+use gaptdar::models::ModelKind;
+use std::sync::LazyLock;
+
+/// The GPU when the crate is built with CUDA and one is present (unless `cpu`), else the CPU; printed once.
+pub fn device(cpu: bool) -> Result<Device> {
+    let dev = if cpu {
+        Device::Cpu
+    } else {
+        Device::cuda_if_available(0).context("probing for a CUDA device")?
+    };
+    eprintln!("device: {}", describe(&dev));
+    Ok(dev)
+}
+
+/// A device in words, for the first line of the examples and the model cards' hardware row.
+pub fn describe(dev: &Device) -> String {
+    match dev {
+        Device::Cpu => match rayon::current_num_threads() {
+            1 => "CPU, 1 thread".to_string(),
+            n => format!("CPU, {n} threads"),
+        },
+        Device::Cuda(_) => "CUDA GPU 0".to_string(),
+        Device::Metal(_) => "Metal GPU 0".to_string(),
+    }
+}
+
+/// A library enum as a clap value: its variants from the library's own list, its names from the library.
+macro_rules! value_enum {
+    ($(#[$doc:meta])* $arg:ident($inner:ty), $all:expr, $name:expr) => {
+        value_enum!($(#[$doc])* $arg($inner), $all, $name, |_| Vec::new());
+    };
+    ($(#[$doc:meta])* $arg:ident($inner:ty), $all:expr, $name:expr, $aliases:expr) => {
+        $(#[$doc])*
+        #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+        pub struct $arg(pub $inner);
+
+        impl ValueEnum for $arg {
+            fn value_variants<'a>() -> &'a [Self] {
+                static ALL: LazyLock<Vec<$arg>> = LazyLock::new(|| $all.into_iter().map($arg).collect());
+                &ALL
+            }
+            fn to_possible_value(&self) -> Option<PossibleValue> {
+                let name: fn($inner) -> &'static str = $name;
+                let aliases: fn($inner) -> Vec<&'static str> = $aliases;
+                Some(PossibleValue::new(name(self.0)).aliases(aliases(self.0)))
+            }
+        }
+
+        impl std::fmt::Display for $arg {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                let name: fn($inner) -> &'static str = $name;
+                f.write_str(name(self.0))
+            }
+        }
+    };
+}
+
+value_enum!(
+    /// `--model`: gaptdar, garmenttracking, garmentnets, nn-propagation.
+    ModelArg(ModelKind),
+    ModelKind::ALL,
+    ModelKind::name
+);
+value_enum!(
+    /// `--category`: shirt, pants, top, skirt (or VR-Folding's names Tshirt, Trousers, Top, Skirt).
+    CategoryArg(Category),
+    Category::ALL,
+    Category::slug,
+    |c| vec![c.dataset_name()]
+);
+value_enum!(
+    /// `--task`: folding, flattening.
+    TaskArg(Task),
+    Task::ALL,
+    Task::name
+);
+
+/// `--preset`: the model's `Config::tiny()` (CPU) or `Config::paper()` (the released sizes).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Preset {
+    /// The CPU preset.
+    Tiny,
+    /// The released code's sizes.
+    Paper,
+}
+
+impl std::fmt::Display for Preset {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Preset::Tiny => "tiny",
+            Preset::Paper => "paper",
+        })
+    }
+}
+
+/// Keeps the Chrome trace being written while alive (`--tracing`); the file is complete when it drops.
+pub struct Tracing(Option<tracing_chrome::FlushGuard>);
+
+/// With `on`, records the library's spans (model stages, loop steps) to `trace-<timestamp>.json` in the working
+/// directory, for chrome://tracing or Perfetto.
+pub fn tracing(on: bool) -> Tracing {
+    if !on {
+        return Tracing(None);
+    }
+    use tracing_subscriber::prelude::*;
+    let (layer, guard) = tracing_chrome::ChromeLayerBuilder::new().build();
+    // The crate's own spans only (its dependencies' events would drown them).
+    let ours = tracing_subscriber::filter::filter_fn(|m| m.target().starts_with("gaptdar"));
+    tracing_subscriber::registry()
+        .with(layer.with_filter(ours))
+        .init();
+    eprintln!("tracing: spans go to trace-*.json in the working directory");
+    Tracing(Some(guard))
+}
+
+/// `--inference '{"key": value, ...}'`: the JSON object of inference overrides (`Null` when not given).
+pub fn inference_overrides(arg: Option<&str>) -> Result<serde_json::Value> {
+    let Some(text) = arg else {
+        return Ok(serde_json::Value::Null);
+    };
+    let v: serde_json::Value =
+        serde_json::from_str(text).with_context(|| format!("--inference {text:?} is not JSON"))?;
+    anyhow::ensure!(
+        v.is_object(),
+        "--inference must be a JSON object such as '{{\"soft_decode_window\": 63}}', got {text}"
+    );
+    Ok(v)
+}

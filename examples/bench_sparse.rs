@@ -190,38 +190,14 @@ fn gemm_only(map: &KernelMap, cin: usize, cout: usize, reps: usize) -> Result<f6
     Ok(flops / (ms * 1e-3) / 1e9)
 }
 
-fn main() -> Result<()> {
-    let args = Args::parse();
-    let threads = 2;
-    std::env::set_var("RAYON_NUM_THREADS", threads.to_string());
-    std::env::set_var("CANDLE_NUM_THREADS", args.candle_threads.to_string());
-    rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build_global()
-        .ok();
-    let dev = Device::Cpu;
-    let load0 = loadavg();
+/// The submanifold 3³ conv cases of the anchor sheet (32→32 and 64→64, fused / fused-GEMM / composed paths):
+/// rulebook, forward, forward with a fresh rulebook, forward + backward, one-thread CPU times.
+fn submanifold_cases(
+    args: &Args,
+    cloud: &dyn Fn(&str) -> Result<Vec<[f32; 3]>>,
+    dev: &Device,
+) -> Result<Vec<Case>> {
     let mut cases = Vec::new();
-
-    // matmul peak, candle (gemm crate), 1024² f32
-    let a = Tensor::ones((1024, 1024), DType::F32, &dev)?;
-    let mm = time_ms(args.reps, || {
-        a.matmul(&a)?;
-        Ok(())
-    })?;
-    let peak = 2.0 * 1024f64.powi(3) / (mm * 1e-3) / 1e9;
-    println!("candle matmul 1024² f32: {mm:.2} ms = {peak:.0} GFLOP/s  (load {load0})");
-
-    let sheet = candle_core::safetensors::load(&args.sheet, &dev)
-        .with_context(|| format!("reading {}", args.sheet))?;
-    let cloud = |key: &str| -> Result<Vec<[f32; 3]>> {
-        Ok(sheet[key]
-            .to_vec2::<f32>()?
-            .into_iter()
-            .map(|r| [r[0], r[1], r[2]])
-            .collect())
-    };
-
     println!(
         "\n{:<44} {:>7} {:>8} {:>9} {:>9} {:>11} {:>11} {:>8} {:>8} {:>9} {:>9}",
         "submanifold conv k3",
@@ -252,10 +228,10 @@ fn main() -> Result<()> {
         })?;
         let map = Arc::new(KernelMap::build(&set, &set, 1, 3)?);
         for c in [32usize, 64] {
-            let x = Var::from_tensor(&Tensor::ones((n, c), DType::F32, &dev)?.affine(0.01, 0.0)?)?;
+            let x = Var::from_tensor(&Tensor::ones((n, c), DType::F32, dev)?.affine(0.01, 0.0)?)?;
             let w =
-                Var::from_tensor(&Tensor::ones((27, c, c), DType::F32, &dev)?.affine(0.01, 0.0)?)?;
-            let r = Tensor::ones((n, c), DType::F32, &dev)?;
+                Var::from_tensor(&Tensor::ones((27, c, c), DType::F32, dev)?.affine(0.01, 0.0)?)?;
+            let r = Tensor::ones((n, c), DType::F32, dev)?;
             for (label, path, direct) in [
                 ("Fused", ConvPath::Fused, true),
                 ("Fused-GEMM", ConvPath::Fused, false),
@@ -346,6 +322,43 @@ fn main() -> Result<()> {
             }
         }
     }
+
+    Ok(cases)
+}
+
+fn main() -> Result<()> {
+    let args = Args::parse();
+    let threads = 2;
+    std::env::set_var("RAYON_NUM_THREADS", threads.to_string());
+    std::env::set_var("CANDLE_NUM_THREADS", args.candle_threads.to_string());
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build_global()
+        .ok();
+    let dev = Device::Cpu;
+    let load0 = loadavg();
+    let mut cases = Vec::new();
+
+    // matmul peak, candle (gemm crate), 1024² f32
+    let a = Tensor::ones((1024, 1024), DType::F32, &dev)?;
+    let mm = time_ms(args.reps, || {
+        a.matmul(&a)?;
+        Ok(())
+    })?;
+    let peak = 2.0 * 1024f64.powi(3) / (mm * 1e-3) / 1e9;
+    println!("candle matmul 1024² f32: {mm:.2} ms = {peak:.0} GFLOP/s  (load {load0})");
+
+    let sheet = candle_core::safetensors::load(&args.sheet, &dev)
+        .with_context(|| format!("reading {}", args.sheet))?;
+    let cloud = |key: &str| -> Result<Vec<[f32; 3]>> {
+        Ok(sheet[key]
+            .to_vec2::<f32>()?
+            .into_iter()
+            .map(|r| [r[0], r[1], r[2]])
+            .collect())
+    };
+
+    cases.extend(submanifold_cases(&args, &cloud, &dev)?);
 
     if args.conv_only {
         return finish(args.json, cases, threads, args.candle_threads, load0, peak);

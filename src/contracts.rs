@@ -65,6 +65,21 @@ impl Observation<'_> {
     }
 }
 
+/// The mesh queries a step tracks: the model's refined mesh NOCS on the steps whose refined queries are carried
+/// forward ([`Observation::refine_mesh`]), else the carried ones — the released code's rule, in one place for
+/// every model (the tracking loop then carries what the model returned in [`Prediction::refined_mesh_nocs`]).
+pub fn tracked_queries(
+    refine_mesh: bool,
+    carried: &[[f32; 3]],
+    refined: &[[f32; 3]],
+) -> Vec<[f32; 3]> {
+    if refine_mesh {
+        refined.to_vec()
+    } else {
+        carried.to_vec()
+    }
+}
+
 /// What a tracker returns for one step.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Prediction {

@@ -31,6 +31,7 @@ pub const HUB_ORG: &str = "gaptdar";
 /// A resolved checkpoint folder.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Checkpoint {
+    /// The folder holding `config.json` and `model.safetensors`.
     pub dir: PathBuf,
 }
 

@@ -39,6 +39,8 @@
 //! # Ok::<(), gaptdar::Error>(())
 //! ```
 
+#![warn(missing_docs)]
+
 pub mod contracts;
 pub mod data;
 pub mod error;

@@ -100,8 +100,11 @@ pub fn accuracy(d_corr_per_frame: &[f64], t: f64) -> f64 {
 pub struct FrameRecord {
     /// The sample key of the frame the prediction is for.
     pub key: String,
+    /// [`d_nocs`] of the frame's point NOCS, metres.
     pub d_nocs: f64,
+    /// [`d_chamfer`] of the predicted mesh query positions, metres.
     pub d_chamf: f64,
+    /// [`d_corr`] of the predicted mesh query positions, metres.
     pub d_corr: f64,
     /// Chamfer distance of a model's reconstructed surface to the GT mesh (GarmentNets), where it has one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -131,11 +134,15 @@ impl FrameRecord {
 /// Means over frames (NaN skipped) and accuracies, in centimetres, as the papers report them.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Summary {
+    /// Number of frames summarised.
     pub frames: usize,
     /// Frames with a NaN metric.
     pub nan_frames: usize,
+    /// Mean D_nocs over frames, centimetres.
     pub d_nocs_cm: f64,
+    /// Mean D_chamf over frames, centimetres.
     pub d_chamf_cm: f64,
+    /// Mean D_corr over frames, centimetres.
     pub d_corr_cm: f64,
     /// `"A@3cm"` → fraction of frames, for each of [`ACCURACY_THRESHOLDS_M`].
     pub accuracy: BTreeMap<String, f64>,
@@ -182,7 +189,9 @@ fn nan_mean(v: impl Iterator<Item = f64>) -> f64 {
 /// Per-frame records and their summary; serialises to the JSON that `eval` writes.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Report {
+    /// The summary of `records`.
     pub summary: Summary,
+    /// One record per evaluated frame.
     pub records: Vec<FrameRecord>,
 }
 

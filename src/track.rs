@@ -26,7 +26,7 @@
 
 use crate::contracts::{Observation, PairSizes, PoseTracker, Prediction, NUM_PRESAMPLE};
 use crate::data::sample::{keep_frames, sample_frame, NocsNoise, SampledFrame, SurfaceSamples};
-use crate::data::{Dataset, Video};
+use crate::data::{Dataset, Frame, Video};
 use crate::geom::knn::NearestNeighbors;
 use crate::metrics::{surface_chamfer, FrameRecord, Report};
 use crate::{Error, Result};
@@ -61,9 +61,11 @@ pub struct TrackOptions {
     pub frame_keep: f64,
     /// Steps during which refined mesh NOCS are carried (0 for GT init; 1 folding / 15 flattening with noise).
     pub max_refine_mesh_step: usize,
+    /// How predicted query positions are scored.
     pub gt: GtCorrespondence,
     /// Track only frames inside grip intervals, as GarmentTracking's evaluation does.
     pub grip_intervals_only: bool,
+    /// Seed of the sampling, the noise and the frame-keep choice (mixed with each video's id).
     pub seed: u64,
 }
 
@@ -100,7 +102,9 @@ impl Default for TrackOptions {
 /// What one step produced, kept for pictures and PLY export.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TrackedFrame {
+    /// The frame's sampled input and its GT NOCS.
     pub input: SampledFrame,
+    /// What the tracker returned.
     pub prediction: Prediction,
     /// The mesh query NOCS used this step.
     pub mesh_nocs: Vec<[f32; 3]>,
@@ -113,12 +117,17 @@ pub struct TrackedFrame {
 /// The result of tracking one video.
 #[derive(Debug, Clone)]
 pub struct TrackRun {
+    /// The tracker's name.
     pub model: String,
+    /// The video tracked.
     pub video_id: String,
+    /// How the frames were scored.
     pub gt: GtCorrespondence,
     /// The initial frame.
     pub first: SampledFrame,
+    /// Every step after the initial frame.
     pub frames: Vec<TrackedFrame>,
+    /// Every step's metrics.
     pub records: Vec<FrameRecord>,
 }
 
@@ -157,6 +166,41 @@ fn video_seed(video_id: &str) -> u64 {
         video_id.bytes().fold(1469598103934665603u64, |h, b| {
             (h ^ u64::from(b)).wrapping_mul(1099511628211)
         })
+    })
+}
+
+/// GT task-space positions of the tracked queries in `frame` (by [`TrackOptions::gt`]): the same surface samples
+/// on the new mesh (exact), or the position of the fresh GT surface sample nearest to each tracked NOCS
+/// (GarmentTracking's protocol; NaN for a non-finite query).
+fn gt_query_positions(
+    opts: &TrackOptions,
+    queries: &SurfaceSamples,
+    frame: &Frame,
+    tracked_nocs: &[[f32; 3]],
+    fseed: u64,
+) -> Result<Vec<[f32; 3]>> {
+    Ok(match opts.gt {
+        GtCorrespondence::Exact => queries.eval(&frame.mesh.verts),
+        GtCorrespondence::NearestNocs => {
+            let fresh = SurfaceSamples::new(
+                &frame.mesh.nocs_verts,
+                &frame.mesh.faces,
+                opts.num_mesh_queries,
+                fseed,
+            )?;
+            let nn = NearestNeighbors::new(&fresh.eval(&frame.mesh.nocs_verts))?;
+            let sim = fresh.eval(&frame.mesh.verts);
+            tracked_nocs
+                .iter()
+                .map(|q| {
+                    if q.iter().all(|x| x.is_finite()) {
+                        sim[nn.nearest(*q).0]
+                    } else {
+                        [f32::NAN; 3]
+                    }
+                })
+                .collect()
+        }
     })
 }
 
@@ -233,29 +277,7 @@ pub fn track_video(
             .refined_mesh_nocs
             .clone()
             .unwrap_or_else(|| mesh_nocs.clone());
-        let gt_mesh_points = match opts.gt {
-            GtCorrespondence::Exact => queries.eval(&frame.mesh.verts),
-            GtCorrespondence::NearestNocs => {
-                let fresh = SurfaceSamples::new(
-                    &frame.mesh.nocs_verts,
-                    &frame.mesh.faces,
-                    opts.num_mesh_queries,
-                    fseed,
-                )?;
-                let nn = NearestNeighbors::new(&fresh.eval(&frame.mesh.nocs_verts))?;
-                let sim = fresh.eval(&frame.mesh.verts);
-                tracked_nocs
-                    .iter()
-                    .map(|q| {
-                        if q.iter().all(|x| x.is_finite()) {
-                            sim[nn.nearest(*q).0]
-                        } else {
-                            [f32::NAN; 3]
-                        }
-                    })
-                    .collect()
-            }
-        };
+        let gt_mesh_points = gt_query_positions(opts, &queries, &frame, &tracked_nocs, fseed)?;
         let mut record = FrameRecord::compute(
             &cur.key,
             &pred.nocs,

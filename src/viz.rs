@@ -10,6 +10,7 @@ use std::path::Path;
 
 /// Panel size in pixels.
 pub const PANEL_W: u32 = 320;
+/// Panel height in pixels.
 pub const PANEL_H: u32 = 240;
 
 /// NOCS in \[0,1\]³ as an RGB colour (clamped).

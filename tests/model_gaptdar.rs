@@ -128,3 +128,68 @@ fn every_ablation_tracks_and_bad_batches_are_typed_errors() {
         .contains("not finite"));
     let _ = PairBatch::default();
 }
+
+#[test]
+fn both_models_share_one_fusion_stage() {
+    // GarmentTracking's stages 1–2 and GaPT-DAR's §4.1 are one implementation on one config: built on the same
+    // variables (tensor names predictor.*, refiner.* in both) they give identical outputs for the same batch.
+    let ds = fixture();
+    let mut gt_cfg = gaptdar::models::garmenttracking::Config::tiny();
+    gt_cfg.fusion.num_points = 256;
+    gt_cfg.fusion.num_mesh_queries = 256;
+    let mut cfg = test_config();
+    cfg.fusion = gt_cfg.fusion.clone();
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+    let gt = gaptdar::models::garmenttracking::GarmentTracking::new(&gt_cfg, vb.clone()).unwrap();
+    let before = vm.all_vars().len();
+    let gd = GaptDar::new(&cfg, vb).unwrap();
+    let gt_names: Vec<String> = vm
+        .data()
+        .lock()
+        .unwrap()
+        .keys()
+        .filter(|k| k.starts_with("predictor.") || k.starts_with("refiner."))
+        .cloned()
+        .collect();
+    assert!(gt_names.len() > 20, "{}", gt_names.len());
+    assert!(vm.all_vars().len() > before, "GaPT-DAR adds its own heads");
+    let batch = pair_batch(&ds, 1, gd.pair_sizes(), 3, Augment::RELEASED).unwrap();
+    let (a, b) = (
+        gt.fusion().forward(&batch, false).unwrap(),
+        gd.fusion().forward(&batch, false).unwrap(),
+    );
+    let same = |x: &candle_core::Tensor, y: &candle_core::Tensor| {
+        assert_eq!(x.dims(), y.dims());
+        let d = (x - y)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert_eq!(d, 0.0);
+    };
+    same(&a.logits, &b.logits);
+    same(&a.refined_logits, &b.refined_logits);
+    same(&a.refined_mesh_nocs, &b.refined_mesh_nocs);
+    same(&a.features, &b.features);
+    // And the outputs depend on the weights (the comparison is not vacuous).
+    let other = VarMap::new();
+    let gt2 = gaptdar::models::garmenttracking::GarmentTracking::new(
+        &gt_cfg,
+        VarBuilder::from_varmap(&other, DType::F32, &Device::Cpu),
+    )
+    .unwrap();
+    let c = gt2.fusion().forward(&batch, false).unwrap();
+    let d = (&a.logits - &c.logits)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert!(d > 0.0);
+}

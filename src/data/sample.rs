@@ -67,6 +67,7 @@ pub fn sample_indices(n: usize, count: usize, seed: u64) -> Vec<usize> {
 /// canonical (NOCS) mesh, or the task-space mesh of any frame — exact cross-frame correspondences.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SurfaceSamples {
+    /// The mesh's triangles (vertex indices), shared by every vertex array the samples are placed on.
     pub faces: Vec<[u32; 3]>,
     /// Face index of each sample.
     pub face: Vec<u32>,
@@ -161,9 +162,13 @@ pub use crate::geom::rotate_y;
 /// `o ~ U(0, o_max)³` and per-point `n ~ N(0, σ²)`; mesh NOCS: `q' = (q − 0.5)⊙s_m + 0.5`. Nothing is clipped.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct NocsNoise {
+    /// Range `(a, b)` of the per-axis point-NOCS scale `s ~ U(a, b)³`.
     pub pc_scale: (f32, f32),
+    /// Upper bound of the per-axis point-NOCS offset `o ~ U(0, o_max)³`, in NOCS units.
     pub pc_offset_max: f32,
+    /// Standard deviation `σ` of the per-point Gaussian noise `n`, in NOCS units.
     pub pc_sigma: f32,
+    /// Range `(a, b)` of the per-axis mesh-NOCS scale `s_m ~ U(a, b)³`.
     pub mesh_scale: (f32, f32),
 }
 

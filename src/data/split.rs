@@ -11,8 +11,11 @@
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Split {
+    /// The training instances (the first `n_train` permuted positions).
     Train,
+    /// The validation instances (the next `n_val`).
     Val,
+    /// The test instances (the rest).
     Test,
 }
 

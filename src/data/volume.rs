@@ -14,6 +14,7 @@ pub const WNF_GROUP: &str = "nocs_winding_number_field";
 /// A cubic scalar volume over NOCS \[0,1\]³, sampled at grid points `i / (res − 1)`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct WindingVolume {
+    /// Grid points along each axis.
     pub res: usize,
     /// `res³` values, index `(ix·res + iy)·res + iz`.
     pub values: Vec<f32>,

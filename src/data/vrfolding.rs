@@ -51,9 +51,13 @@ pub struct Mesh {
 /// The VR hand poses of a frame (25 joints per hand).
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct HandPose {
+    /// Left-hand joint positions (`left_hand_pos`), one row per joint, as stored.
     pub left_pos: Vec<[f32; 3]>,
+    /// Right-hand joint positions (`right_hand_pos`), one row per joint, as stored.
     pub right_pos: Vec<[f32; 3]>,
+    /// Left-hand joint orientations as Euler angles (`left_hand_euler`), as stored.
     pub left_euler: Vec<[f32; 3]>,
+    /// Right-hand joint orientations as Euler angles (`right_hand_euler`), as stored.
     pub right_euler: Vec<[f32; 3]>,
 }
 
@@ -112,21 +116,25 @@ impl SampleAttrs {
 pub struct Frame {
     /// The sample key, `<inst5>_<Cat>_<video6>_<frame6>`.
     pub key: String,
+    /// The sample's `.zattrs`.
     pub attrs: SampleAttrs,
     /// World positions of the fused cloud, metres.
     pub points: Vec<[f32; 3]>,
     /// GT canonical coordinates of each point, \[0,1\]³.
     pub nocs: Vec<[f32; 3]>,
+    /// Colour of each point, 8-bit RGB.
     pub rgb: Vec<[u8; 3]>,
     /// 0 = garment (foreground), anything else = table/background.
     pub cls: Vec<u8>,
     /// Points per camera view.
     pub sizes: Vec<i64>,
+    /// The full garment mesh at this frame.
     pub mesh: Mesh,
     /// Vertex ids held by the left hand, `[-1]` when empty.
     pub left_grip: Vec<i32>,
     /// Vertex ids held by the right hand, `[-1]` when empty.
     pub right_grip: Vec<i32>,
+    /// The VR hand poses, when the sample stores `hand_pose/`.
     pub hand_pose: Option<HandPose>,
 }
 
@@ -188,9 +196,13 @@ fn is_gripped(left: &[i32], right: &[i32]) -> bool {
 /// The fields of a sample key `<inst5>_<Cat>_<video6>_<frame6>`.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct SampleKey<'a> {
+    /// The garment instance, zero-padded to 5 digits in VR-Folding.
     pub instance: &'a str,
+    /// The category as the dataset spells it (`Tshirt`, `Trousers`, ...).
     pub category: &'a str,
+    /// The video id, zero-padded to 6 digits in VR-Folding.
     pub video: &'a str,
+    /// The frame number, zero-padded to 6 digits in VR-Folding.
     pub frame: &'a str,
 }
 
@@ -232,6 +244,7 @@ pub fn sample_key(instance: u32, category: Category, video: u32, frame: u32) -> 
 /// A video: a run of consecutive samples (in key order) with the same `video_id`.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Video {
+    /// The frames' shared `video_id` attr (see [`SampleAttrs::video_id`]).
     pub video_id: String,
     /// Indices into [`Dataset::keys`].
     pub frames: Range<usize>,

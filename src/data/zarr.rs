@@ -19,17 +19,29 @@ const MAX_CHUNK_BYTES: usize = 1 << 31;
 /// The element type of a zarr array (numpy's fixed-size kinds).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DType {
+    /// `bool`, one byte (`b1`).
     Bool,
+    /// `u8` (`u1`).
     U8,
+    /// `i8` (`i1`).
     I8,
+    /// `u16` (`u2`).
     U16,
+    /// `i16` (`i2`).
     I16,
+    /// `u32` (`u4`).
     U32,
+    /// `i32` (`i4`).
     I32,
+    /// `u64` (`u8`).
     U64,
+    /// `i64` (`i8`).
     I64,
+    /// IEEE half precision (`f2`).
     F16,
+    /// `f32` (`f4`).
     F32,
+    /// `f64` (`f8`).
     F64,
 }
 
@@ -98,8 +110,11 @@ impl DType {
 /// Blosc's pre-compression filter.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Shuffle {
+    /// No shuffle (Blosc `shuffle: 0`).
     None,
+    /// Byte shuffle (Blosc `shuffle: 1`).
     Byte,
+    /// Bit shuffle (Blosc `shuffle: 2`).
     Bit,
 }
 
@@ -108,12 +123,18 @@ pub enum Shuffle {
 pub enum Compressor {
     /// Blosc 1.x frames (`cname` is only informative when reading: each frame names its own codec).
     Blosc {
+        /// The inner codec named in the metadata: `lz4`, `lz4hc`, `zstd` or `zlib`.
         cname: String,
+        /// Compression level (0–9).
         clevel: i32,
+        /// The shuffle filter applied before compressing.
         shuffle: Shuffle,
     },
+    /// numcodecs' Zstd: one Zstandard frame.
     Zstd,
+    /// numcodecs' Zlib: one zlib stream.
     Zlib,
+    /// numcodecs' GZip: one gzip stream.
     Gzip,
     /// numcodecs' LZ4: a 4-byte little-endian length, then one LZ4 block.
     Lz4,
@@ -122,8 +143,11 @@ pub enum Compressor {
 /// The parsed `.zarray` of one array.
 #[derive(Debug, Clone)]
 pub struct ArrayMeta {
+    /// Extent of each dimension, in elements.
     pub shape: Vec<usize>,
+    /// Chunk extent along each dimension, in elements (same rank as `shape`).
     pub chunks: Vec<usize>,
+    /// The element type.
     pub dtype: DType,
     /// Whether the stored bytes are big-endian.
     pub big_endian: bool,
@@ -131,7 +155,9 @@ pub struct ArrayMeta {
     pub fortran_order: bool,
     /// The fill value for missing chunks, as stored (`null`, a number, `"NaN"`, ...).
     pub fill_value: Value,
+    /// The compressor of every chunk; `None` when chunks are stored raw.
     pub compressor: Option<Compressor>,
+    /// The separator between chunk indices in chunk file names (`.` or `/`).
     pub dimension_separator: char,
 }
 
@@ -761,8 +787,11 @@ pub fn blosc_compress_lz4_byteshuffle(data: &[u8], typesize: usize) -> Vec<u8> {
 /// An array's decoded contents: little-endian bytes of the whole array in C order.
 #[derive(Debug, Clone)]
 pub struct ArrayData {
+    /// The array's parsed `.zarray` (`big_endian` and `fortran_order` describe the stored chunks, not `bytes`).
     pub meta: ArrayMeta,
+    /// The whole array's elements, little-endian, in C order.
     pub bytes: Vec<u8>,
+    /// The array's folder (used in error messages).
     pub path: PathBuf,
 }
 
@@ -1065,7 +1094,9 @@ impl ArrayData {
 
 /// Elements that can be written as a zarr array.
 pub trait Element: Copy {
+    /// The zarr dtype this Rust type is written as.
     const DTYPE: DType;
+    /// Appends the value's little-endian bytes to `out`.
     fn put_le(self, out: &mut Vec<u8>);
 }
 

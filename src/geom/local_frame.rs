@@ -8,7 +8,9 @@ use crate::geom::rotate_y;
 /// Where local coordinates sit in the world: `local = rotate_y(p − centroid, yaw)`.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct LocalFrame {
+    /// The local origin in world coordinates (the cloud's centroid), metres.
     pub centroid: [f32; 3],
+    /// Rotation about +Y, radians, applied after the shift (see [`rotate_y`]); 0 for none.
     pub yaw: f32,
 }
 

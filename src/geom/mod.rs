@@ -1,8 +1,9 @@
 //! Geometry on the CPU side: nearest neighbours ([`knn`]), triangle meshes, mesh IO (OBJ, PLY), welding, manifold checks, and the
 //! point–triangle / ray–triangle queries the synthetic data generator and its tests use; and GaPT-DAR's geometric
-//! blocks: projection planes ([`plane`]), their supervision ([`gt_plane`]), the voting heads' aggregation and
-//! losses ([`voting`]), the eq. (3) pre-alignment ([`prealign`]) and the TPS warp ([`tps`]). `docs/gaptdar.md`
-//! records the decisions behind them. GarmentNets': [`winding`] numbers and [`marching_cubes`] (docs/garmentnets.md).
+//! blocks: projection planes ([`plane`]), their supervision ([`gt_plane`]), the eq. (3) pre-alignment
+//! ([`prealign`]) and the TPS warp ([`tps`]); the tensor versions that GaPT-DAR trains (differentiable planes,
+//! the voting heads' aggregation and losses) live with the model, in `models::gaptdar`. `docs/gaptdar.md` records
+//! the decisions behind them. GarmentNets': [`winding`] numbers and [`marching_cubes`] (docs/garmentnets.md).
 //!
 //! Positions are `[f32; 3]` in metres; faces are `[u32; 3]` vertex indices.
 

@@ -18,7 +18,9 @@
 //! Deviation (docs/models.md): the released code samples the volume with query x on the volume's last axis
 //! (NOCS z); here each query axis samples its own axis. Checkpoints of the original code therefore do not load.
 
-use crate::contracts::{Observation, PairBatch, PairSizes, PoseTracker, Prediction, Trainable};
+use crate::contracts::{
+    tracked_queries, Observation, PairBatch, PairSizes, PoseTracker, Prediction, Trainable,
+};
 use crate::geom::local_frame::{fit_clouds, to_local_clouds, LocalFrame};
 use crate::hub::ModelConfig;
 use crate::models::fusion::{
@@ -437,6 +439,11 @@ impl GarmentTracking {
         Ok(())
     }
 
+    /// The fusion stage (stages 1–2 of GarmentTracking, §4.1 of GaPT-DAR: the same code in both models).
+    pub fn fusion(&self) -> &FusionStage {
+        &self.fusion
+    }
+
     /// Stages 1 and 2.
     pub fn forward(&self, x: &Batch, train: bool) -> Result<Output> {
         self.fusion.forward(x, train)
@@ -522,12 +529,7 @@ impl PoseTracker for GarmentTracking {
         let decoding = self.cfg.inference.decoding;
         let nocs = decoding.tracked_point_nocs(&out)?;
         let refined = to_rows(&out.refined_mesh_nocs)?;
-        // Queries: the refined mesh NOCS on the steps that refine, else the carried ones (as the released code).
-        let queries = if obs.refine_mesh {
-            refined.clone()
-        } else {
-            obs.mesh_nocs.to_vec()
-        };
+        let queries = tracked_queries(obs.refine_mesh, obs.mesh_nocs, &refined);
         let mesh_points = frames[0].to_world(&to_rows(&self.warp(
             &out.features,
             &nocs,

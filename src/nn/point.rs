@@ -552,13 +552,17 @@ pub struct SaLevel {
 pub struct PointNet2Config {
     /// Input feature width (RGB: 3).
     pub in_channels: usize,
+    /// The first set abstraction, on the input points.
     pub sa1: SaLevel,
+    /// The second set abstraction, on SA1's centres.
     pub sa2: SaLevel,
     /// Global abstraction MLP widths (its input is SA2's width + 3).
     pub global_mlp: Vec<usize>,
     /// FP3 (global → SA2 centres, k = 1), FP2 (→ SA1 centres, k = 3), FP1 (→ input points, k = 3) widths.
     pub fp3: Vec<usize>,
+    /// FP2 MLP widths (SA1 centres, k = 3; its input is FP3's width + SA1's width).
     pub fp2: Vec<usize>,
+    /// FP1 MLP widths (input points, k = 3; its input is FP2's width + `in_channels`); the last is the output width.
     pub fp1: Vec<usize>,
 }
 

@@ -73,10 +73,15 @@ impl Default for ClothParams {
 /// `lift`, over `[t0, t0 + duration]`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Trajectory {
+    /// Start position of the grip point, world metres.
     pub from: [f32; 3],
+    /// End position of the grip point, world metres.
     pub to: [f32; 3],
+    /// Peak height of the vertical arc above the straight blend, metres (0 for a straight move).
     pub lift: f32,
+    /// Simulation time at which the move starts, seconds.
     pub t0: f32,
+    /// Length of the move, seconds (≤ 0 jumps straight to `to`).
     pub duration: f32,
 }
 

@@ -43,43 +43,70 @@ pub fn to_nocs(p: [f32; 3], bb: [[f32; 3]; 2]) -> [f32; 3] {
 pub enum Pattern {
     /// T-shirt with short or long sleeves.
     Shirt {
+        /// Half the body width from the armpits up to the shoulders.
         body_half_width: f32,
+        /// Half the body width at the hem.
         hem_half_width: f32,
+        /// Hem-to-shoulder-line height of the body.
         length: f32,
+        /// Length of the sleeve's upper edge, shoulder point to cuff.
         sleeve_length: f32,
         /// Angle of the sleeve below the horizontal.
         sleeve_angle: f32,
+        /// Sleeve width where it joins the body (shoulder point to armpit).
         sleeve_width: f32,
+        /// Width of the cuff opening.
         cuff_width: f32,
+        /// Half the width of the neck opening at the shoulder line.
         neck_half_width: f32,
+        /// How far the neckline dips below the shoulder line at the centre.
         neck_depth: f32,
+        /// Canonical depth of each panel away from the seams (about half the garment's thickness).
         half_depth: f32,
     },
     /// Sleeveless top.
     Top {
+        /// Half the body width at the armpits.
         body_half_width: f32,
+        /// Half the body width at the hem.
         hem_half_width: f32,
+        /// Hem-to-shoulder-line height.
         length: f32,
+        /// Drop from the shoulder line to the armpit.
         armhole_depth: f32,
+        /// Distance from the centre line to each shoulder strap's outer edge.
         strap_half_span: f32,
+        /// Half the width of the neck opening at the shoulder line.
         neck_half_width: f32,
+        /// How far the neckline dips below the shoulder line at the centre.
         neck_depth: f32,
+        /// Canonical depth of each panel away from the seams (about half the garment's thickness).
         half_depth: f32,
     },
     /// Trousers (or shorts at the short end of the range).
     Pants {
+        /// Half the waist width.
         waist_half_width: f32,
+        /// Waist-to-leg-hem length.
         length: f32,
+        /// Crotch depth below the waist.
         rise: f32,
+        /// How far each leg hem's outer corner reaches beyond the waist's half width.
         leg_spread: f32,
+        /// Width of each leg opening at the hem.
         leg_hem_width: f32,
+        /// Canonical depth of each panel away from the seams (about half the garment's thickness).
         half_depth: f32,
     },
     /// A-line skirt.
     Skirt {
+        /// Half the waist width.
         waist_half_width: f32,
+        /// Half the hem width.
         hem_half_width: f32,
+        /// Waist-to-hem length.
         length: f32,
+        /// Canonical depth of each panel away from the seams (about half the garment's thickness).
         half_depth: f32,
     },
 }

@@ -16,9 +16,11 @@ pub struct Intrinsics {
     pub height: usize,
     /// Focal lengths (px).
     pub fx: f32,
+    /// Vertical focal length (px).
     pub fy: f32,
     /// Principal point (px).
     pub cx: f32,
+    /// Principal point's y (px).
     pub cy: f32,
 }
 

@@ -9,16 +9,20 @@ pub struct CardInfo<'a> {
     pub model: &'a str,
     /// `tiny`, `paper`, ...
     pub preset: &'a str,
+    /// The garment category trained on.
     pub category: crate::data::Category,
     /// One line per training root: path, provenance attrs, videos, frames, pairs.
     pub data: Vec<String>,
     /// The exact command that produced the checkpoint.
     pub command: &'a str,
+    /// The run (the last stage's, with steps and wall time summed over stages).
     pub report: &'a TrainReport,
     /// For models trained in stages (GarmentNets): each stage's name and report, one table row each; empty
     /// for single-stage training (`report` is the row).
     pub stages: Vec<(String, TrainReport)>,
+    /// Trainable parameters.
     pub parameters: usize,
+    /// What it ran on (e.g. `CPU, 2 threads`).
     pub hardware: String,
     /// Test-split metrics of this checkpoint, from this run.
     pub metrics: Option<&'a crate::metrics::Summary>,

@@ -32,21 +32,28 @@ use std::time::Instant;
 /// Options of [`train`].
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct TrainOptions {
+    /// Optimiser steps (the schedule's length).
     pub steps: usize,
     /// Stop after this many minutes of wall time, whatever `steps` says.
     pub minutes: Option<f64>,
+    /// Pairs per step.
     pub batch_size: usize,
+    /// Peak learning rate (AdamW).
     pub lr: f64,
+    /// AdamW weight decay.
     pub weight_decay: f64,
+    /// Steps of linear warm-up.
     pub warmup_steps: usize,
     /// Validate every this many steps (and at the end).
     pub val_every: usize,
     /// Pairs per validation.
     pub val_pairs: usize,
+    /// The augmentation of training pairs (validation always uses the released one).
     pub augment: Augment,
     /// Train on pairs up to this many samples apart ([`Dataset::frame_pairs_strided`]); 1 = consecutive pairs, as
     /// released. Validation always uses consecutive pairs.
     pub max_stride: usize,
+    /// Seed of the pair choice and of every pair's sampling.
     pub seed: u64,
 }
 
@@ -81,38 +88,51 @@ pub fn learning_rate(step: usize, total: usize, lr: f64, warmup: usize) -> f64 {
 /// What the trainer reports after each step.
 #[derive(Debug, Clone)]
 pub struct Progress {
+    /// Steps done.
     pub step: usize,
+    /// Steps planned.
     pub steps: usize,
+    /// This step's weighted loss.
     pub loss: f32,
+    /// This step's loss terms, by name.
     pub terms: Vec<(&'static str, f32)>,
+    /// This step's learning rate.
     pub lr: f64,
+    /// The validation loss, on the steps that validate.
     pub val_loss: Option<f32>,
+    /// Wall time since training started, seconds.
     pub elapsed_s: f64,
 }
 
 /// The outcome of a run, for the model card.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct TrainReport {
+    /// Steps done.
     pub steps: usize,
+    /// Wall time, seconds.
     pub wall_seconds: f64,
+    /// Training pairs available.
     pub train_pairs: usize,
+    /// Validation pairs available.
     pub val_pairs: usize,
     /// Whether validation pairs came from the val split (false: held out of train, the roots had no val split).
     pub val_from_split: bool,
+    /// The last step's training loss.
     pub final_train_loss: f32,
     /// `(step, mean validation loss)`.
     pub val_history: Vec<(usize, f32)>,
+    /// The options of the run.
     pub options: TrainOptions,
 }
 
-/// Trains `model` (whose variables live in `varmap`) on the frame pairs of `roots`.
-pub fn train(
-    model: &impl Trainable,
-    varmap: &VarMap,
+/// `(root, k, k2)` pairs of `roots`: training pairs (strides up to `opts.max_stride`) of the train split, and
+/// validation pairs of the val split — or, for roots without one, a seeded tenth of the consecutive train pairs
+/// (the flag says which).
+#[allow(clippy::type_complexity)]
+fn split_pairs(
     roots: &[Dataset],
     opts: &TrainOptions,
-    mut progress: impl FnMut(&Progress),
-) -> Result<TrainReport> {
+) -> Result<(Vec<(usize, usize, usize)>, Vec<(usize, usize, usize)>, bool)> {
     let mut train_pairs = Vec::new();
     let mut val_pairs = Vec::new();
     for (r, ds) in roots.iter().enumerate() {
@@ -148,6 +168,18 @@ pub fn train(
             "no training pairs: the roots have no consecutive frames inside grip intervals",
         ));
     }
+    Ok((train_pairs, val_pairs, val_from_split))
+}
+
+/// Trains `model` (whose variables live in `varmap`) on the frame pairs of `roots`.
+pub fn train(
+    model: &impl Trainable,
+    varmap: &VarMap,
+    roots: &[Dataset],
+    opts: &TrainOptions,
+    mut progress: impl FnMut(&Progress),
+) -> Result<TrainReport> {
+    let (train_pairs, val_pairs, val_from_split) = split_pairs(roots, opts)?;
     let sizes = model.pair_sizes();
     let targets = Targets::new();
     let params = candle_nn::ParamsAdamW {

@@ -141,10 +141,13 @@ pub struct FusionConfig {
     pub num_mesh_queries: usize,
     /// Voxel edge of the sparse backbone, metres.
     pub voxel_size: f32,
+    /// The sparse ResUNet shared by both frames (RGB in, `d_model` features out).
     pub backbone: ResUNetConfig,
     /// Transformer width (= backbone output channels).
     pub d_model: usize,
+    /// Hidden width of the transformer's feed-forward layers.
     pub ffn_hidden: usize,
+    /// Dropout of the transformer (training only).
     pub dropout: f64,
     /// Softmax temperature of the attention scores (cosine similarities): 1 in the released code.
     #[serde(default = "unit_temperature")]
@@ -170,11 +173,15 @@ pub struct FusionConfig {
     pub feature_dim: usize,
     /// NOCS bins per axis.
     pub nocs_bins: usize,
-    /// Refiner widths: point MiniPointNet, mesh MiniPointNet, mesh global MiniPointNet, the two heads' hidden.
+    /// Refiner widths: point MiniPointNet (the mesh nets and the two heads' hidden layers below).
     pub refiner_point: [usize; 3],
+    /// Refiner widths: mesh MiniPointNet.
     pub refiner_mesh: [usize; 3],
+    /// Refiner widths: the mesh global MiniPointNet.
     pub refiner_mesh_global: [usize; 3],
+    /// Refiner widths: hidden layers of the point Δlogits head.
     pub refiner_point_head: [usize; 2],
+    /// Refiner widths: hidden layers of the mesh scale-and-offset head.
     pub refiner_mesh_head: [usize; 2],
 }
 
@@ -347,8 +354,9 @@ pub fn check_batch(x: &Batch, cfg: &FusionConfig, targets: bool) -> Result<()> {
 /// What the network predicts for a batch.
 #[derive(Debug, Clone)]
 pub struct Output {
-    /// (B, N, bins, 3) stage-1 logits and their refinement.
+    /// (B, N, bins, 3) stage-1 logits.
     pub logits: Tensor,
+    /// (B, N, bins, 3) the refiner's logits (stage-1 logits + Δlogits).
     pub refined_logits: Tensor,
     /// (B, M, 3) refined mesh NOCS.
     pub refined_mesh_nocs: Tensor,

@@ -136,49 +136,16 @@ impl GaptDar {
                 .broadcast_mul(&inv_r.broadcast_as((b, k, 1))?.contiguous()?)?)
         };
         let (sw2, sm2) = (norm2(&sw, n)?, norm2(&sm, m)?);
-        // 2D PointNets and the correlation layer on the control grid.
-        let fw = self
-            .pointnet_observed
-            .forward_t(&Tensor::cat(&[&sw2, point_nocs], 2)?, train)?;
-        let fm = self
-            .pointnet_mesh
-            .forward_t(&Tensor::cat(&[&sm2, queries], 2)?, train)?;
-        let g = self.cfg.tps_grid;
-        let unit = GridBox::unit();
-        let (pw, _) = splat_bilinear(&sw2, &fw, &unit, g, g)?.mean(1e-3)?;
-        let (pm, _) = splat_bilinear(&sm2, &fm, &unit, g, g)?.mean(1e-3)?;
-        let c = fw.dim(2)?;
-        // (B, C, g, g) ⊙ (B, C, g, g) -> (B, C·g²) -> θ (B, g², 2)
-        let corr = (pw * pm)?.reshape((b, c * g * g))?;
-        let mut theta = self.regressor.forward(&corr)?.reshape((b, g * g, 2))?;
-        if self.cfg.tps_affine_init {
-            // The observed points' NOCS, pre-aligned and projected on the mesh plane, pair each point's mesh-plane
-            // position with its observed-plane one: their least-squares affine map starts θ.
-            let spn = norm2(&mesh_plane.project(point_aligned)?, n)?;
-            let init = self
-                .tps
-                .affine_theta(&to_rows2(&spn)?, &to_rows2(&sw2)?, b)?;
-            theta = (theta + Tensor::from_vec(init, (b, g * g, 2), &self.device)?)?;
-        }
+        let spn = if self.cfg.tps_affine_init {
+            Some(norm2(&mesh_plane.project(point_aligned)?, n)?)
+        } else {
+            None
+        };
+        let (theta, fm) = self.tps_theta(&sw2, &sm2, point_nocs, queries, spn.as_ref(), train)?;
         // (B, M, 2), normalised observed-plane coordinates
         let warped = self.tps.warp(&sm2, &theta)?;
-        // Depth: observed depths (cm) and warped-query features splatted on the observed plane.
-        let (hw, dn) = (self.cfg.depth_grid, 100.0);
-        let obs_vals = Tensor::cat(
-            &[
-                (sw.narrow(2, 2, 1)? * dn)?,
-                Tensor::ones((b, n, 1), DType::F32, &self.device)?,
-            ],
-            2,
-        )?;
-        let so = splat_bilinear(&sw2, &obs_vals, &unit, hw, hw)?;
-        // channel 0 of the weighted mean: the observed depth
-        let obs_depth = so.mean(1e-3)?.0.narrow(1, 0, 1)?;
-        let wd = warped.detach();
-        let sq = splat_bilinear(&wd, &fm, &unit, hw, hw)?;
-        let grid = Tensor::cat(&[&obs_depth, &so.weight, &sq.sum, &sq.weight], 1)?;
-        let depth_map = self.depth.forward(&grid)?; // (B, 1, H, W), cm
-        let depth_cm = bilinear_sample(&depth_map, &wd, &unit)?; // (B, M, 1)
+        let (depth_map, depth_cm) = self.depth_map(&sw, &sw2, &warped, &fm)?;
+        let dn = 100.0;
         let r = Tensor::from_vec(radius.clone(), (b, 1, 1), &self.device)?;
         let ab = warped.broadcast_mul(&r.broadcast_as((b, m, 1))?.contiguous()?)?;
         let depth = (&depth_cm / dn)?;
@@ -202,6 +169,73 @@ impl GaptDar {
             planes,
             aligned: aligned.clone(),
         })
+    }
+
+    /// §4.3: the 2D PointNet features of both projections (`sw2`, `sm2`: normalised plane coordinates), their
+    /// correlation on the TPS control grid and the regressed θ (B, g², 2), started at the least-squares affine map
+    /// from the observed points' mesh-plane positions `spn` where given; and the mesh stream's features (B, M, C).
+    fn tps_theta(
+        &self,
+        sw2: &Tensor,
+        sm2: &Tensor,
+        point_nocs: &Tensor,
+        queries: &Tensor,
+        spn: Option<&Tensor>,
+        train: bool,
+    ) -> Result<(Tensor, Tensor)> {
+        let b = sw2.dim(0)?;
+        let fw = self
+            .pointnet_observed
+            .forward_t(&Tensor::cat(&[sw2, point_nocs], 2)?, train)?;
+        let fm = self
+            .pointnet_mesh
+            .forward_t(&Tensor::cat(&[sm2, queries], 2)?, train)?;
+        let g = self.cfg.tps_grid;
+        let unit = GridBox::unit();
+        let (pw, _) = splat_bilinear(sw2, &fw, &unit, g, g)?.mean(1e-3)?;
+        let (pm, _) = splat_bilinear(sm2, &fm, &unit, g, g)?.mean(1e-3)?;
+        let c = fw.dim(2)?;
+        // (B, C, g, g) ⊙ (B, C, g, g) -> (B, C·g²) -> θ (B, g², 2)
+        let corr = (pw * pm)?.reshape((b, c * g * g))?;
+        let mut theta = self.regressor.forward(&corr)?.reshape((b, g * g, 2))?;
+        if let Some(spn) = spn {
+            // The observed points' NOCS, pre-aligned and projected on the mesh plane, pair each point's mesh-plane
+            // position with its observed-plane one: their least-squares affine map starts θ.
+            let init = self.tps.affine_theta(&to_rows2(spn)?, &to_rows2(sw2)?, b)?;
+            theta = (theta + Tensor::from_vec(init, (b, g * g, 2), &self.device)?)?;
+        }
+        Ok((theta, fm))
+    }
+
+    /// §4.4: the observed depths (cm; `sw` holds (a, b, d) in metres, `sw2` the normalised (a, b)) and the
+    /// warped queries' features `fm` splatted on the observed plane, the regressed depth map (B, 1, H, W) in cm,
+    /// and its bilinear read-out at each warped query (B, M, 1), cm.
+    fn depth_map(
+        &self,
+        sw: &Tensor,
+        sw2: &Tensor,
+        warped: &Tensor,
+        fm: &Tensor,
+    ) -> Result<(Tensor, Tensor)> {
+        let (b, n, _) = sw.dims3()?;
+        let (hw, dn) = (self.cfg.depth_grid, 100.0);
+        let unit = GridBox::unit();
+        let obs_vals = Tensor::cat(
+            &[
+                (sw.narrow(2, 2, 1)? * dn)?,
+                Tensor::ones((b, n, 1), DType::F32, &self.device)?,
+            ],
+            2,
+        )?;
+        let so = splat_bilinear(sw2, &obs_vals, &unit, hw, hw)?;
+        // channel 0 of the weighted mean: the observed depth
+        let obs_depth = so.mean(1e-3)?.0.narrow(1, 0, 1)?;
+        let wd = warped.detach();
+        let sq = splat_bilinear(&wd, fm, &unit, hw, hw)?;
+        let grid = Tensor::cat(&[&obs_depth, &so.weight, &sq.sum, &sq.weight], 1)?;
+        let depth_map = self.depth.forward(&grid)?; // (B, 1, H, W), cm
+        let depth_cm = bilinear_sample(&depth_map, &wd, &unit)?; // (B, M, 1)
+        Ok((depth_map, depth_cm))
     }
 
     /// The direct3d ablation head: `[aligned − centroid, NOCS, global fused feature]` → displacement of each

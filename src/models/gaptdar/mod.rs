@@ -5,7 +5,7 @@
 //!   `P*_{k+1}` of the observed points, the refined mesh NOCS `P′_{k+1}` of the M queries and fused features;
 //! - §4.2 voting-based projection, one plane per stream: the observed points (task space) and the pre-aligned
 //!   mesh queries (rest state, eq. 3); a three-layer MLP per point regresses `V_i ∈ R⁷` (normal, offset to the
-//!   pivot, heat) and [`vote_plane`] aggregates them; ablations `svd` and `xoz`;
+//!   pivot, heat) and [`voting::vote_plane`] aggregates them; ablations `svd` and `xoz`;
 //! - §4.3 garment deformation: 2D PointNet features of both projections, a correlation layer (features pooled
 //!   onto the TPS control grid, multiplied element-wise), a regressor to θ, the TPS warp `T(S′_m | θ)` from the
 //!   mesh plane to the observed plane, `L_GD` (eq. 4); ablation `direct3d`;
@@ -29,7 +29,8 @@ use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 use crate::contracts::{
-    Observation, PairBatch, PairSizes, PlaneSearch, PlaneView, PoseTracker, Prediction, Trainable,
+    tracked_queries, Observation, PairBatch, PairSizes, PlaneSearch, PlaneView, PoseTracker,
+    Prediction, Trainable,
 };
 use crate::geom::plane::Plane;
 use crate::geom::tps::Tps;
@@ -329,16 +330,20 @@ pub struct InferenceOutput {
     /// [`Prediction::nocs`] / [`Prediction::carried_nocs`] (`NocsDecoding::reported_point_nocs`; by default the
     /// refined head's argmax, nothing else carried).
     pub nocs: Vec<[f32; 3]>,
+    /// The tracked NOCS to carry where they differ from the reported ones.
     pub carried_nocs: Option<Vec<[f32; 3]>>,
     /// The refiner's mesh NOCS of the queries.
     pub refined_mesh_nocs: Vec<[f32; 3]>,
+    /// The deformation stage's outputs.
     pub deformed: Deformed,
 }
 
 /// The named loss terms of one training step.
 #[derive(Debug, Clone)]
 pub struct Losses {
+    /// The weighted sum (what the optimiser steps on).
     pub total: Tensor,
+    /// Each term's unweighted value, by name.
     pub terms: Vec<(&'static str, f32)>,
 }
 
@@ -404,6 +409,11 @@ impl GaptDar {
     /// The configuration.
     pub fn config(&self) -> &Config {
         &self.cfg
+    }
+
+    /// The fusion stage (stages 1–2 of GarmentTracking, §4.1 of GaPT-DAR: the same code in both models).
+    pub fn fusion(&self) -> &FusionStage {
+        &self.fusion
     }
 
     /// This model with another projection or deformation switch (the ablations evaluated on one checkpoint).
@@ -546,12 +556,7 @@ impl GaptDar {
         let tracked = decoding.tracked_point_nocs(&out)?;
         let nocs = rows(&tracked, b, dev)?;
         let refined = to_rows(&out.refined_mesh_nocs)?;
-        // Queries: the refined mesh NOCS on the steps that refine, else the carried ones (as GarmentTracking).
-        let queries = if refine_mesh {
-            refined.clone()
-        } else {
-            x.mesh_nocs.clone()
-        };
+        let queries = tracked_queries(refine_mesh, &x.mesh_nocs, &refined);
         let pos2 = rows(&x.pos2, b, dev)?;
         let (aligned, fits) = self.prealign(&queries, &x.pos2, b)?;
         let point_aligned = apply_fits(&fits, &tracked, b, dev)?;

@@ -1,0 +1,76 @@
+//! Stage 1 of GarmentNets: canonical coordinates — PointNet++ per-point features and the NOCS bin head.
+
+use super::Config;
+use crate::nn::point::PointNet2;
+use crate::Result;
+use candle_core::{Device, Module, ModuleT, Tensor};
+use candle_nn::{Dropout, Linear, VarBuilder};
+
+#[derive(Debug, Clone)]
+pub(super) struct CanonicalNet {
+    backbone: PointNet2,
+    head: [Linear; 2],
+    dropout: Dropout,
+    nocs_head: Linear,
+}
+
+impl CanonicalNet {
+    pub(super) fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        let c = cfg.pointnet2.out_channels();
+        let f = cfg.feature_dim;
+        Ok(Self {
+            backbone: PointNet2::new(&cfg.pointnet2, vb.pp("backbone"))?,
+            head: [
+                candle_nn::linear(c, f, vb.pp("head.0"))?,
+                candle_nn::linear(f, f, vb.pp("head.1"))?,
+            ],
+            dropout: Dropout::new(cfg.dropout),
+            nocs_head: candle_nn::linear(f, cfg.nocs_bins * 3, vb.pp("nocs_head"))?,
+        })
+    }
+
+    pub(super) fn forward(
+        &self,
+        cfg: &Config,
+        pos: &[[f32; 3]],
+        rgb: &[[f32; 3]],
+        b: usize,
+        dev: &Device,
+        train: bool,
+    ) -> Result<(Tensor, Tensor)> {
+        let _span = tracing::info_span!("garmentnets.canonical").entered();
+        let n = pos.len() / b;
+        let mut x = Tensor::from_vec(
+            rgb.iter().flatten().copied().collect::<Vec<f32>>(),
+            (b * n, 3),
+            dev,
+        )?;
+        if cfg.xyz_features {
+            // (B·N, 3) local positions beside the colours
+            let p = Tensor::from_vec(
+                pos.iter().flatten().copied().collect::<Vec<f32>>(),
+                (b * n, 3),
+                dev,
+            )?;
+            x = Tensor::cat(&[&x, &p], 1)?;
+        }
+        let (h, _global) = self.backbone.forward_t(&x, pos, &vec![n; b], train)?;
+        // Linear → ReLU → Dropout → Linear → Dropout: the 128-d per-point feature.
+        let h = self
+            .dropout
+            .forward_t(&self.head[0].forward(&h)?.relu()?, train)?;
+        let features = self.dropout.forward_t(&self.head[1].forward(&h)?, train)?;
+        // (B·N, bins·3) -> (B, N, bins, 3), the original's layout
+        let logits = self
+            .nocs_head
+            .forward(&features)?
+            .reshape((b, n, cfg.nocs_bins, 3))?;
+        // (logits (B, N, bins, 3), features (B, N, F))
+        Ok((logits, features.reshape((b, n, cfg.feature_dim))?))
+    }
+}
+
+/// Per point and axis, the largest softmax probability over the bins of (B, N, bins, 3) logits → (B, N, 3).
+pub fn bin_confidence(logits: &Tensor) -> Result<Tensor> {
+    Ok(candle_nn::ops::softmax(logits, 2)?.max(2)?)
+}

@@ -6,6 +6,8 @@
 //! Uses 2 threads (rayon and candle), medians of ≥ `reps` runs after 3 warm-up calls. Inputs are
 //! `../shared/fixtures/bench_sheet/sheet_points.safetensors`, voxelised like the anchors (`notes/anchors.md`).
 
+mod common;
+
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -326,7 +328,11 @@ fn submanifold_cases(
     Ok(cases)
 }
 
-fn main() -> Result<()> {
+fn main() -> std::process::ExitCode {
+    common::run(try_main)
+}
+
+fn try_main() -> Result<()> {
     let args = Args::parse();
     let threads = 2;
     std::env::set_var("RAYON_NUM_THREADS", threads.to_string());

@@ -6,6 +6,8 @@
 //! cargo run --release --example bench_train -- --points 500 --queries 1000 --batch-size 8
 //! ```
 
+mod common;
+
 use anyhow::Result;
 use candle_core::{DType, Device};
 use candle_nn::{Optimizer, VarBuilder, VarMap};
@@ -40,7 +42,11 @@ struct Args {
     data: Option<PathBuf>,
 }
 
-fn main() -> Result<()> {
+fn main() -> std::process::ExitCode {
+    common::run(try_main)
+}
+
+fn try_main() -> Result<()> {
     let args = Args::parse();
     let mut cfg = match args.preset.as_str() {
         "paper" => Config::paper(),

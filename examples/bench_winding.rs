@@ -9,6 +9,8 @@
 //! The mesh is synthetic: an open tube (a torso without its caps: two openings) of 64 × 35 vertices, 4352 faces,
 //! elliptic, bent and wrinkled, inside [0.1, 0.9]³ — the size of a VR-Folding shirt (≈ 2.2k vertices, ≈ 4.3k faces).
 
+mod common;
+
 use std::time::Instant;
 
 use anyhow::Result;
@@ -72,7 +74,11 @@ fn grid(res: usize) -> Vec<[f32; 3]> {
         .collect()
 }
 
-fn main() -> Result<()> {
+fn main() -> std::process::ExitCode {
+    common::run(try_main)
+}
+
+fn try_main() -> Result<()> {
     let args = Args::parse();
     let mesh = tube(64, 35);
     let res = args.res;

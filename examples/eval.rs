@@ -37,13 +37,19 @@ struct Args {
     #[arg(long, value_delimiter = ',', required = true)]
     models: Vec<String>,
     /// Categories to generate test videos for (without --data).
-    #[arg(long, value_delimiter = ',', default_value = "shirt")]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "shirt",
+        ignore_case = true
+    )]
     categories: Vec<CategoryArg>,
     /// Tasks to generate test videos for (without --data), or the task of every --data root.
     #[arg(
         long = "task",
         value_delimiter = ',',
-        default_value = "folding,flattening"
+        default_value = "folding,flattening",
+        ignore_case = true
     )]
     tasks: Vec<TaskArg>,
     /// VR-Folding-layout category roots to evaluate instead of generated data (repeatable).
@@ -76,6 +82,13 @@ struct Args {
     /// Override every checkpoint's inference options, a JSON object (e.g. '{"soft_decode_window": 63}').
     #[arg(long)]
     inference: Option<String>,
+    /// Which videos of each --data root to score: its test split (as the papers), val, train, or all videos (a
+    /// root of one's own, or of one instance, has no test split). Generated test videos are always all scored.
+    #[arg(long, default_value = "test")]
+    split: SplitArg,
+    /// Score only the videos of these instances (comma-separated ids, as in the sample keys) of each --data root.
+    #[arg(long, value_delimiter = ',')]
+    instances: Vec<String>,
     /// Evaluate on the CPU even when built with CUDA.
     #[arg(long)]
     cpu: bool,
@@ -93,6 +106,19 @@ enum Ablation {
     Deformation,
 }
 
+/// `--split`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum SplitArg {
+    /// The test split (GarmentTracking's 8:1:1 instance split).
+    Test,
+    /// The validation split.
+    Val,
+    /// The training split.
+    Train,
+    /// Every video of the root.
+    All,
+}
+
 /// A root to evaluate and what it holds.
 struct Root {
     ds: Dataset,
@@ -100,7 +126,7 @@ struct Root {
     task: Task,
 }
 
-fn roots(args: &Args) -> Result<Vec<Root>> {
+fn roots(args: &Args, out_dir: &std::path::Path) -> Result<Vec<Root>> {
     let mut out = Vec::new();
     if !args.data.is_empty() {
         let task: Task = args.tasks.first().context("--task")?.0;
@@ -121,8 +147,7 @@ fn roots(args: &Args) -> Result<Vec<Root>> {
         let category: Category = c.0;
         for t in &args.tasks {
             let task: Task = t.0;
-            let dir = args
-                .out
+            let dir = out_dir
                 .join("data")
                 .join(format!("{}-{task}", category.slug()))
                 .join(category.dataset_name());
@@ -150,16 +175,42 @@ fn roots(args: &Args) -> Result<Vec<Root>> {
     Ok(out)
 }
 
-fn main() -> Result<()> {
+fn main() -> std::process::ExitCode {
+    common::run(try_main)
+}
+
+fn try_main() -> Result<()> {
     let args = Args::parse();
     let _trace = common::tracing(args.tracing);
     let device = common::device(args.cpu)?;
     let overrides = common::inference_overrides(args.inference.as_deref())?;
-    let roots = roots(&args)?;
+    // Everything the arguments decide is checked before any video is generated or tracked.
+    anyhow::ensure!(
+        args.models.iter().all(|m| !m.trim().is_empty()),
+        "--models names an empty model (comma-separated checkpoint names or paths)"
+    );
+    anyhow::ensure!(args.videos > 0, "--videos must be at least 1");
+    anyhow::ensure!(args.frames >= 2, "--frames must be at least 2");
+    for &noise in &args.noise {
+        for &keep in &args.frame_keep {
+            TrackOptions {
+                noise_level: noise,
+                frame_keep: keep,
+                ..TrackOptions::default()
+            }
+            .validate()?;
+        }
+    }
+    anyhow::ensure!(
+        !args.data.is_empty() || (args.split == SplitArg::Test && args.instances.is_empty()),
+        "--split and --instances select videos of --data roots; generated test videos are all scored"
+    );
     let mut variants: Vec<Variant> = Vec::new();
     for name in &args.models {
         variants.extend(variants_of(name, args.ablation, &device, &overrides)?);
     }
+    let out = common::OutDir::create(&args.out, true)?;
+    let roots = roots(&args, out.path())?;
     let mut rows: Vec<Value> = Vec::new();
     for mut variant in variants {
         eprintln!("model: {} ({})", variant.tracker.name(), variant.name);
@@ -173,13 +224,13 @@ fn main() -> Result<()> {
             }
         }
     }
-    std::fs::create_dir_all(&args.out)?;
     std::fs::write(
-        args.out.join("results.json"),
+        out.path().join("results.json"),
         serde_json::to_string_pretty(&rows)? + "\n",
     )?;
     let md = tables(&rows);
-    std::fs::write(args.out.join("results.md"), &md)?;
+    std::fs::write(out.path().join("results.md"), &md)?;
+    out.commit()?;
     println!("{md}");
     println!("wrote {}/results.json and results.md", args.out.display());
     Ok(())
@@ -187,7 +238,7 @@ fn main() -> Result<()> {
 
 /// The tracking options of one setting, at the tracker's sizes (the baseline tracks at the tiny presets').
 fn options(args: &Args, tracker: &dyn PoseTracker, noise: u32, keep: f64) -> TrackOptions {
-    let mut opts = TrackOptions {
+    let opts = TrackOptions {
         noise_level: noise,
         frame_keep: keep,
         max_refine_mesh_step: usize::from(noise > 0),
@@ -199,14 +250,10 @@ fn options(args: &Args, tracker: &dyn PoseTracker, noise: u32, keep: f64) -> Tra
         seed: args.seed,
         ..TrackOptions::default()
     };
-    if let Some(s) = tracker.sizes() {
-        opts = opts.with_sizes(s);
-    } else {
-        opts.num_points = 1000;
-        opts.num_mesh_queries = 2000;
-        opts.voxel_size = 0.005;
+    match tracker.sizes() {
+        Some(s) => opts.with_sizes(s),
+        None => common::baseline_sizes(opts),
     }
-    opts
 }
 
 /// One row of results.json: `variant` on the test videos of `root` at one noise level and frame-keep ratio.
@@ -218,15 +265,7 @@ fn evaluate(
     keep: f64,
 ) -> Result<Value> {
     let name = &variant.name;
-    // Generated roots are all test data; real roots use their test split.
-    let videos = if args.data.is_empty() {
-        root.ds.videos().iter().collect::<Vec<_>>()
-    } else {
-        root.ds.split_videos(Split::Test)
-    };
-    if videos.is_empty() {
-        bail!("{}: no test videos", root.ds.root().display());
-    }
+    let videos = videos_of(args, root)?;
     let opts = options(args, variant.tracker.as_ref(), noise, keep);
     let bar = ProgressBar::new(videos.len() as u64);
     bar.set_style(ProgressStyle::with_template(
@@ -239,20 +278,31 @@ fn evaluate(
     ));
     let mut records = Vec::new();
     let mut used = 0;
+    let mut first_error = None;
     for v in &videos {
         match track_video(&root.ds, v, variant.tracker.as_mut(), &opts) {
             Ok(run) => {
                 records.extend(run.records);
                 used += 1;
             }
-            Err(e) => bar.println(format!("skipping video {}: {e}", v.video_id)),
+            Err(e) => {
+                let line = format!("{name}: skipping video {}: {e}", v.video_id);
+                // Through the bar on a terminal; plainly when stderr is a log file (the bar hides itself).
+                if bar.is_hidden() {
+                    eprintln!("{line}");
+                } else {
+                    bar.println(&line);
+                }
+                first_error.get_or_insert(e);
+            }
         }
         bar.inc(1);
     }
     bar.finish_and_clear();
-    if records.is_empty() {
+    if let Some(e) = first_error.filter(|_| records.is_empty()) {
         bail!(
-            "{name}: no video of {} could be tracked",
+            "{name}: none of the {} video(s) of {} could be tracked; the first: {e}",
+            videos.len(),
             root.ds.root().display()
         );
     }
@@ -273,6 +323,50 @@ fn evaluate(
         m.extend(s.metric_fields());
     }
     Ok(row)
+}
+
+/// The videos of `root` to score: all of a generated root; the `--split` of a `--data` root, restricted to
+/// `--instances`.
+fn videos_of<'a>(args: &Args, root: &'a Root) -> Result<Vec<&'a gaptdar::data::Video>> {
+    if args.data.is_empty() {
+        return Ok(root.ds.videos().iter().collect());
+    }
+    let mut videos = match args.split {
+        SplitArg::Test => root.ds.split_videos(Split::Test),
+        SplitArg::Val => root.ds.split_videos(Split::Val),
+        SplitArg::Train => root.ds.split_videos(Split::Train),
+        SplitArg::All => root.ds.videos().iter().collect(),
+    };
+    if !args.instances.is_empty() {
+        let keys = root.ds.keys();
+        let mut kept = Vec::new();
+        for v in videos {
+            let key = gaptdar::data::vrfolding::parse_sample_key(&keys[v.frames.start])?;
+            if args.instances.iter().any(|i| i == key.instance) {
+                kept.push(v);
+            }
+        }
+        videos = kept;
+    }
+    if videos.is_empty() {
+        let counts =
+            [Split::Train, Split::Val, Split::Test].map(|s| root.ds.split_instances(s).len());
+        bail!(
+            "{}: no {} videos{} (its instances split {} train / {} val / {} test; --split all scores every \
+             video)",
+            root.ds.root().display(),
+            format!("{:?}", args.split).to_lowercase(),
+            if args.instances.is_empty() {
+                String::new()
+            } else {
+                format!(" of instances {}", args.instances.join(", "))
+            },
+            counts[0],
+            counts[1],
+            counts[2]
+        );
+    }
+    Ok(videos)
 }
 
 /// One tracker to evaluate, with its ablation switches (GaPT-DAR only).

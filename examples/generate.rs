@@ -16,6 +16,7 @@ use anyhow::{Context, Result};
 use clap::Parser;
 use common::{CategoryArg, TaskArg};
 use gaptdar::data::{Category, Task};
+use gaptdar::geom::repair::RepairOptions;
 use gaptdar::synth::{self, garment::Garment, GenConfig};
 use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
@@ -24,10 +25,10 @@ use rayon::prelude::*;
 #[command(about = "Generate VR-Folding-like synthetic garment videos")]
 struct Args {
     /// Garment category (dataset names Tshirt, Trousers, … also accepted).
-    #[arg(long)]
+    #[arg(long, ignore_case = true)]
     category: CategoryArg,
     /// Manipulation task.
-    #[arg(long, default_value = "folding")]
+    #[arg(long, default_value = "folding", ignore_case = true)]
     task: TaskArg,
     /// Number of videos.
     #[arg(long, default_value_t = 4)]
@@ -51,6 +52,9 @@ struct Args {
     /// Up axis of --garment-mesh: y or z.
     #[arg(long, default_value = "y")]
     up: char,
+    /// Scale applied to --garment-mesh before import (0.01 for centimetres, 0.001 for millimetres).
+    #[arg(long, default_value_t = 1.0)]
+    scale: f32,
     /// Write PNG contact sheets of each video here.
     #[arg(long)]
     preview: Option<PathBuf>,
@@ -79,9 +83,63 @@ struct Args {
     threads: usize,
 }
 
-fn main() -> Result<()> {
+/// The most points per view and worker threads the generator takes (a mistyped value would allocate without bound
+/// or oversubscribe the cores).
+const MAX_POINTS_PER_VIEW: usize = 1_000_000;
+const MAX_THREADS: usize = 256;
+
+/// Every argument checked before any garment is built or file written.
+fn validate(args: &Args) -> Result<()> {
+    anyhow::ensure!(args.videos > 0, "--videos must be at least 1");
+    anyhow::ensure!(args.frames >= 2, "--frames must be at least 2");
+    anyhow::ensure!(
+        args.fps.is_finite() && args.fps > 0.0 && args.fps <= 1000.0,
+        "--fps must be in (0, 1000], got {}",
+        args.fps
+    );
+    anyhow::ensure!(
+        args.width >= 8 && args.height >= 8 && args.width <= 8192 && args.height <= 8192,
+        "--width and --height must be 8 to 8192 pixels, got {}×{}",
+        args.width,
+        args.height
+    );
+    anyhow::ensure!(
+        args.hfov > 1.0 && args.hfov < 179.0,
+        "--hfov must be between 1 and 179 degrees, got {}",
+        args.hfov
+    );
+    if let Some(k) = &args.intrinsics {
+        anyhow::ensure!(
+            k.len() == 4 && k[0] > 0.0 && k[1] > 0.0 && k.iter().all(|x| x.is_finite()),
+            "--intrinsics fx,fy,cx,cy needs positive finite focal lengths, got {k:?}"
+        );
+    }
+    anyhow::ensure!(
+        (1..=MAX_POINTS_PER_VIEW).contains(&args.points_per_view),
+        "--points-per-view must be 1 to {MAX_POINTS_PER_VIEW}, got {}",
+        args.points_per_view
+    );
+    anyhow::ensure!(
+        args.depth_noise.is_finite() && args.depth_noise >= 0.0,
+        "--depth-noise must be finite and ≥ 0, got {}",
+        args.depth_noise
+    );
+    anyhow::ensure!(
+        args.threads <= MAX_THREADS,
+        "--threads must be at most {MAX_THREADS} (0 = all cores), got {}",
+        args.threads
+    );
+    Ok(())
+}
+
+fn main() -> std::process::ExitCode {
+    common::run(try_main)
+}
+
+fn try_main() -> Result<()> {
     let args = Args::parse();
     let (category, task): (Category, Task) = (args.category.0, args.task.0);
+    validate(&args)?;
     if args.threads > 0 {
         rayon::ThreadPoolBuilder::new()
             .num_threads(args.threads)
@@ -98,15 +156,24 @@ fn main() -> Result<()> {
     cfg.camera.intrinsics = args.intrinsics.as_ref().map(|v| [v[0], v[1], v[2], v[3]]);
     cfg.camera.points_per_view = args.points_per_view;
     cfg.camera.depth_noise = args.depth_noise;
-    let custom = match &args.garment_mesh {
+    anyhow::ensure!(
+        args.scale.is_finite() && args.scale > 0.0,
+        "--scale must be a finite number > 0, got {}",
+        args.scale
+    );
+    let (custom, repair_note) = match &args.garment_mesh {
         Some(p) => {
-            let mesh = gaptdar::geom::load_mesh(p)?;
-            Some(
-                Garment::from_mesh(&mesh, category, args.up)
-                    .with_context(|| format!("{}", p.display()))?,
-            )
+            let mut mesh = gaptdar::geom::load_mesh(p)?;
+            mesh.verts
+                .iter_mut()
+                .for_each(|v| *v = v.map(|c| c * args.scale));
+            let (g, report) =
+                Garment::from_mesh_with(&mesh, category, args.up, &RepairOptions::default())
+                    .with_context(|| format!("{}", p.display()))?;
+            eprintln!("{}: {report}", p.display());
+            (Some(g), Some(report))
         }
-        None => None,
+        None => (None, None),
     };
     if let Some(dir) = &args.preview {
         std::fs::create_dir_all(dir)?;
@@ -142,6 +209,13 @@ fn main() -> Result<()> {
             attrs.insert("seed".into(), args.seed.into());
             attrs.insert("videos".into(), args.videos.into());
             attrs.insert("frames".into(), args.frames.into());
+            if let Some(r) = &repair_note {
+                attrs.insert("garment_mesh_repair".into(), r.to_string().into());
+                attrs.insert(
+                    "garment_mesh_repair_counts".into(),
+                    serde_json::to_value(r)?,
+                );
+            }
             w.set_root_attrs(&attrs)?;
             Some(w)
         }

@@ -7,6 +7,8 @@
 //! cargo run --release --example tps_grid -- --data data/shirt-folding.zarr/Tshirt --data data/shirt-flattening.zarr/Tshirt
 //! ```
 
+mod common;
+
 use anyhow::Result;
 use candle_core::{Device, Tensor};
 use clap::Parser;
@@ -31,7 +33,11 @@ struct Args {
     grids: Vec<usize>,
 }
 
-fn main() -> Result<()> {
+fn main() -> std::process::ExitCode {
+    common::run(try_main)
+}
+
+fn try_main() -> Result<()> {
     let args = Args::parse();
     let opts = GtPlaneOptions {
         candidates: 256,

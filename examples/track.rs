@@ -31,10 +31,10 @@ struct Args {
     #[arg(long)]
     checkpoint: Option<String>,
     /// Garment category of the generated video and of the default checkpoint.
-    #[arg(long, default_value = "shirt")]
+    #[arg(long, default_value = "shirt", ignore_case = true)]
     category: CategoryArg,
     /// Task of the generated video.
-    #[arg(long, default_value = "folding")]
+    #[arg(long, default_value = "folding", ignore_case = true)]
     task: TaskArg,
     /// Read this VR-Folding category root instead of generating a video.
     #[arg(long)]
@@ -73,12 +73,21 @@ struct Args {
     tracing: bool,
 }
 
-fn main() -> Result<()> {
+fn main() -> std::process::ExitCode {
+    common::run(try_main)
+}
+
+fn try_main() -> Result<()> {
     let args = Args::parse();
     let _trace = common::tracing(args.tracing);
     let t0 = std::time::Instant::now();
     let (category, task) = (args.category.0, args.task.0);
     let dev = common::device(args.cpu)?;
+    if args.checkpoint.is_some() && args.model.0 == ModelKind::NnPropagation {
+        anyhow::bail!(
+            "--model nn-propagation has no checkpoint; leave out --checkpoint (or name the model)"
+        );
+    }
     let name = match (&args.checkpoint, args.model.0) {
         (Some(c), _) => c.clone(),
         (None, ModelKind::NnPropagation) => ModelKind::NnPropagation.name().into(),
@@ -92,8 +101,15 @@ fn main() -> Result<()> {
         )
     })?;
     eprintln!("model: {} ({name})", model.name());
-    std::fs::create_dir_all(&args.out)?;
-    let ds = dataset(&args, category, task)?;
+    // Every option is checked before any data is generated.
+    let opts = options(&args, model.as_ref())?;
+    anyhow::ensure!(
+        args.frames >= 2,
+        "--frames {} : a video needs at least 2 frames",
+        args.frames
+    );
+    let out = common::OutDir::create(&args.out, true)?;
+    let ds = dataset(&args, out.path(), category, task)?;
     let video = match &args.video {
         Some(id) => ds
             .videos()
@@ -107,10 +123,35 @@ fn main() -> Result<()> {
             .or(ds.videos().first())
             .context("the root holds no video")?,
     };
+    if args.data.is_none() && gaptdar::track::tracked_frames(&ds, video, &opts)?.len() < 2 {
+        // The scripts grip the garment a few frames in: say how long a video must be.
+        let first = ds.grip_interval_ids()?.iter().position(|&i| i >= 0);
+        anyhow::bail!(
+            "the generated {}-frame video has fewer than 2 frames inside grip intervals{}",
+            args.frames,
+            first.map_or(String::new(), |g| format!(
+                " (gripping starts at frame {g}): use --frames {} or more",
+                g + 2
+            ))
+        );
+    }
+    // Models that reconstruct a surface (GarmentNets' marching cubes) draw it in a fourth panel.
+    model.set_surface_extraction(!args.no_surface);
+    let run = track_video(&ds, video, model.as_mut(), &opts)?;
+    report(&run, model.as_ref(), &name, category, task, out.path())?;
+    draw(&run, out.path())?;
+    out.commit()?;
+    println!(
+        "wrote {}/{{metrics.json, frame_*.png, contact_sheet.png, pred_*.ply}} (panels: input coloured by predicted NOCS | predicted complete garment | ground truth [| GaPT-DAR's plane view] [| GarmentNets' reconstructed surface, also surface_*.ply]) in {:.1} s",
+        args.out.display(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+/// The tracking options from the arguments, at the model's sizes (the baseline's where it has none), checked.
+fn options(args: &Args, model: &dyn PoseTracker) -> Result<TrackOptions> {
     let opts = TrackOptions {
-        num_points: 1000,
-        num_mesh_queries: 2000,
-        voxel_size: 0.005,
         noise_level: args.noise,
         frame_keep: args.frame_keep,
         max_refine_mesh_step: usize::from(args.noise > 0),
@@ -125,23 +166,14 @@ fn main() -> Result<()> {
     // The model's own sizes; the baseline tracks at the tiny presets' sizes.
     let opts = match model.sizes() {
         Some(s) => opts.with_sizes(s),
-        None => opts,
+        None => common::baseline_sizes(opts),
     };
-    // Models that reconstruct a surface (GarmentNets' marching cubes) draw it in a fourth panel.
-    model.set_surface_extraction(!args.no_surface);
-    let run = track_video(&ds, video, model.as_mut(), &opts)?;
-    report(&run, model.as_ref(), &name, category, task, &args.out)?;
-    draw(&run, &args.out)?;
-    println!(
-        "wrote {}/{{metrics.json, frame_*.png, contact_sheet.png, pred_*.ply}} (panels: input coloured by predicted NOCS | predicted complete garment | ground truth [| GaPT-DAR's plane view] [| GarmentNets' reconstructed surface, also surface_*.ply]) in {:.1} s",
-        args.out.display(),
-        t0.elapsed().as_secs_f64()
-    );
-    Ok(())
+    opts.validate()?;
+    Ok(opts)
 }
 
 /// The video's root: `--data`, or one video generated now into `<out>/data` (a seed the training data never used).
-fn dataset(args: &Args, category: Category, task: Task) -> Result<Dataset> {
+fn dataset(args: &Args, out: &Path, category: Category, task: Task) -> Result<Dataset> {
     if let Some(root) = &args.data {
         return Ok(Dataset::open(root)?);
     }
@@ -149,7 +181,7 @@ fn dataset(args: &Args, category: Category, task: Task) -> Result<Dataset> {
     g.frames = args.frames;
     g.seed = args.seed;
     let video = gaptdar::synth::generate_video(&g, 0, None)?;
-    let generated = args.out.join("data").join(category.dataset_name());
+    let generated = out.join("data").join(category.dataset_name());
     if generated.exists() {
         std::fs::remove_dir_all(&generated)?;
     }

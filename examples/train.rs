@@ -66,9 +66,12 @@ struct Args {
     /// Start from this checkpoint's weights (the optimiser state starts fresh).
     #[arg(long)]
     resume: Option<String>,
-    /// Output checkpoint folder.
+    /// Output checkpoint folder (written whole at the end; an existing one needs --force).
     #[arg(long)]
     out: PathBuf,
+    /// Replace an existing --out checkpoint.
+    #[arg(long)]
+    force: bool,
     /// A line for the model card on how the data was made (e.g. the generate commands).
     #[arg(long)]
     data_note: Option<String>,
@@ -181,7 +184,11 @@ impl Zoo for GarmentNets {
     }
 }
 
-fn main() -> Result<()> {
+fn main() -> std::process::ExitCode {
+    common::run(try_main)
+}
+
+fn try_main() -> Result<()> {
     let args = Args::parse();
     let _trace = common::tracing(args.tracing);
     match args.model.0 {
@@ -192,9 +199,41 @@ fn main() -> Result<()> {
     }
 }
 
+/// The most pairs per step `--batch-size` takes (a mistyped size would allocate without bound).
+const MAX_BATCH: usize = 1024;
+
 fn run<M: Zoo>(args: Args) -> Result<()> {
     if args.max_stride == 0 {
         bail!("--max-stride must be at least 1");
+    }
+    if args.steps == 0 {
+        bail!("--steps must be at least 1");
+    }
+    if !(1..=MAX_BATCH).contains(&args.batch_size) {
+        bail!(
+            "--batch-size must be 1 to {MAX_BATCH}, got {}",
+            args.batch_size
+        );
+    }
+    if let Some(m) = args.minutes.filter(|m| !(m.is_finite() && *m > 0.0)) {
+        bail!("--minutes must be a finite number > 0, got {m}");
+    }
+    let rates_ok = args.lr.is_finite()
+        && args.lr > 0.0
+        && args.weight_decay.is_finite()
+        && args.weight_decay >= 0.0;
+    if !rates_ok {
+        bail!(
+            "--lr must be finite and > 0 and --weight-decay finite and ≥ 0, got {} and {}",
+            args.lr,
+            args.weight_decay
+        );
+    }
+    if args.out.exists() && !args.force {
+        bail!(
+            "{} exists; pass --force to replace it (a checkpoint is not overwritten silently)",
+            args.out.display()
+        );
     }
     if !(args.nocs_noise >= 0.0 && args.nocs_noise.is_finite()) {
         bail!(
@@ -228,6 +267,14 @@ fn run<M: Zoo>(args: Args) -> Result<()> {
         if gaptdar::hub::architecture_json(&stored)? != gaptdar::hub::architecture_json(&cfg)? {
             bail!("--resume {r}: its architecture differs from preset {preset}");
         }
+        if serde_json::to_value(&stored)? != serde_json::to_value(&cfg)?
+            || stored.training_json()? != cfg.training_json()?
+        {
+            eprintln!(
+                "note: --resume {r}: its inference options or training settings differ from preset {preset}; \
+                 this run and the checkpoint it writes use the preset's"
+            );
+        }
         ck.load_weights(&varmap)?;
         eprintln!("resumed from {}", ck.dir.display());
     }
@@ -251,12 +298,16 @@ fn run<M: Zoo>(args: Args) -> Result<()> {
         },
         parameters,
         hardware: common::describe(&device),
+        training: serde_json::to_string(&cfg.training_json()?)?,
         metrics: summary.as_ref(),
         metrics_protocol: protocol,
     });
-    let ck = gaptdar::hub::save(&args.out, &cfg, &varmap, &card)?;
+    // Written whole: into a partial folder, renamed onto --out at the end.
+    let out = common::OutDir::create(&args.out, args.force)?;
+    gaptdar::hub::save(out.path(), &cfg, &varmap, &card)?;
+    out.commit()?;
     println!("{}", card);
-    println!("wrote {}", ck.dir.display());
+    println!("wrote {}", args.out.display());
     Ok(())
 }
 
@@ -264,7 +315,10 @@ fn run<M: Zoo>(args: Args) -> Result<()> {
 /// fusion-stage overrides; and the preset's name for the model card.
 fn config<M: Zoo>(args: &Args) -> Result<(M::Cfg, String)> {
     let (mut cfg, preset) = match &args.config {
-        Some(p) => (config_file::<M>(p)?, format!("custom ({})", p.display())),
+        Some(p) => (
+            config_file::<M>(p, args.preset)?,
+            format!("custom ({})", p.display()),
+        ),
         None => (M::preset(args.preset), args.preset.to_string()),
     };
     if args.attention_temperature.is_some() || args.search_nocs_prior.is_some() {
@@ -282,7 +336,7 @@ fn config<M: Zoo>(args: &Args) -> Result<(M::Cfg, String)> {
 }
 
 /// A config file in either layout (flat, as older checkpoints, or split; `hub::parse_config`).
-fn config_file<M: Zoo>(p: &Path) -> Result<M::Cfg> {
+fn config_file<M: Zoo>(p: &Path, preset: Preset) -> Result<M::Cfg> {
     let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
     let value: serde_json::Value =
         serde_json::from_str(&text).with_context(|| format!("{} is not JSON", p.display()))?;
@@ -290,6 +344,13 @@ fn config_file<M: Zoo>(p: &Path) -> Result<M::Cfg> {
     let training = if p.file_name() == Some(std::ffi::OsStr::new("config.json")) && beside.is_file()
     {
         Some(serde_json::from_str(&std::fs::read_to_string(&beside)?)?)
+    } else if value.get("training").is_none()
+        && M::Cfg::LEGACY_TRAINING_KEYS
+            .iter()
+            .all(|k| value.get(*k).is_none())
+    {
+        // A file with the architecture only: train with the --preset's training settings.
+        Some(M::preset(preset).training_json()?)
     } else {
         None
     };
@@ -311,12 +372,25 @@ fn train_stages<M: Zoo>(
             args.stage1_share
         );
     }
+    let only = match &args.only_stage {
+        None => None,
+        Some(name) => Some(stages.iter().position(|s| s == name).with_context(|| {
+            format!(
+                "--only-stage {name:?}: {} trains in stages {}",
+                M::NAME,
+                stages.join(", ")
+            )
+        })?),
+    };
     let mut reports = Vec::new();
     for (i, stage) in stages.iter().enumerate() {
-        // Two stages: stage 1 gets `stage1_share` of both budgets, stage 2 the rest.
-        let share = match (stages.len(), i) {
-            (1, _) => 1.0,
-            (_, 0) => args.stage1_share,
+        if only.is_some_and(|o| o != i) {
+            continue;
+        }
+        // Two stages: stage 1 gets `stage1_share` of both budgets, stage 2 the rest; one stage alone gets all.
+        let share = match (stages.len(), i, only) {
+            (1, _, _) | (_, _, Some(_)) => 1.0,
+            (_, 0, None) => args.stage1_share,
             _ => 1.0 - args.stage1_share,
         };
         let steps = ((args.steps as f64 * share).round() as usize).max(1);

@@ -28,8 +28,9 @@ pub struct Observation<'a> {
     pub refine_mesh: bool,
 }
 
-/// Fails with a typed error on an empty or non-finite point set (the wording of `geom::knn::check_points`).
-fn check_rows(points: &[[f32; 3]], what: &str) -> Result<()> {
+/// Fails with a typed error on an empty or non-finite point set; `what` names the set in the message. (Every
+/// layer checks its point sets with this one function; `geom::knn` re-exports it.)
+pub fn check_points(points: &[[f32; 3]], what: &str) -> Result<()> {
     if points.is_empty() {
         return Err(Error::invalid(format!("{what}: empty point set")));
     }
@@ -45,10 +46,10 @@ fn check_rows(points: &[[f32; 3]], what: &str) -> Result<()> {
 impl Observation<'_> {
     /// Fails with a typed error on empty, mismatched or non-finite input.
     pub fn validate(&self) -> Result<()> {
-        check_rows(self.points, "observation points")?;
-        check_rows(self.prev_points, "previous points")?;
-        check_rows(self.prev_nocs, "previous NOCS")?;
-        check_rows(self.mesh_nocs, "mesh NOCS queries")?;
+        check_points(self.points, "observation points")?;
+        check_points(self.prev_points, "previous points")?;
+        check_points(self.prev_nocs, "previous NOCS")?;
+        check_points(self.mesh_nocs, "mesh NOCS queries")?;
         if self.rgb.len() != self.points.len() || self.prev_rgb.len() != self.prev_points.len() {
             return Err(Error::invalid(
                 "observation: colours and points differ in length",
@@ -226,8 +227,6 @@ pub struct PairBatch {
     pub gt_mesh_nocs: Vec<[f32; 3]>,
     /// Target: the queries' task-space positions.
     pub gt_mesh_points: Vec<[f32; 3]>,
-    /// Per pair, frame k+1's sample key (empty where a batch is built by hand).
-    pub keys2: Vec<String>,
     /// GaPT-DAR's plane targets, one per pair, where [`PairSizes::planes`] asks for them.
     pub gt_planes: Vec<PairPlanes>,
     /// GarmentNets' shape targets, where [`PairSizes::volume`] asks for them: NOCS query points of frame k+1's
@@ -250,7 +249,6 @@ impl PairBatch {
         self.gt_nocs2.extend(o.gt_nocs2);
         self.gt_mesh_nocs.extend(o.gt_mesh_nocs);
         self.gt_mesh_points.extend(o.gt_mesh_points);
-        self.keys2.extend(o.keys2);
         self.gt_planes.extend(o.gt_planes);
         self.volume_queries.extend(o.volume_queries);
         self.volume_wnf.extend(o.volume_wnf);
@@ -277,6 +275,10 @@ pub struct PairSizes {
 /// GarmentTracking's input pipeline draws this many garment points per frame before voxel downsampling
 /// (`num_pc_sample: 8000` in its configs).
 pub const NUM_PRESAMPLE: usize = 8000;
+
+/// The most points or mesh queries per frame the tracking loop and the configs accept (far above any preset:
+/// `paper()` tracks 6000), so a mistyped size is an error and not an allocation of gigabytes.
+pub const MAX_PER_FRAME: usize = 1_000_000;
 
 /// How GarmentNets' canonical-volume queries are drawn per frame.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]

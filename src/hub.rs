@@ -54,10 +54,7 @@ impl Checkpoint {
     /// The `"model"` field of `config.json` (which model of the zoo the checkpoint is for).
     pub fn model_name(&self) -> Result<String> {
         let path = self.config_path();
-        let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
-        let value: serde_json::Value = serde_json::from_str(&text)
-            .map_err(|e| Error::Config(format!("{}: not JSON: {e}", path.display())))?;
-        value
+        read_json(&path)?
             .get("model")
             .and_then(|m| m.as_str())
             .map(str::to_string)
@@ -154,6 +151,10 @@ pub fn parse_config<C: ModelConfig>(
         Some(m) => return Err(bad(format!("a {m:?} checkpoint, not {:?}", C::MODEL))),
         None => return Err(bad("no \"model\" field".into())),
     }
+    let inference = match inference {
+        Value::Object(o) if o.is_empty() => &Value::Null,
+        other => other,
+    };
     let mut section = |name: &str, legacy: &[&str]| -> Result<Map<String, Value>> {
         let mut s = match obj.remove(name) {
             None => Map::new(),
@@ -184,8 +185,13 @@ pub fn parse_config<C: ModelConfig>(
             )))
         }
     }
-    obj.insert("inference".into(), Value::Object(inf));
-    obj.insert("training".into(), Value::Object(tr));
+    // Absent sections take the model's defaults (`#[serde(default)]`); present ones may be partial.
+    if !inf.is_empty() {
+        obj.insert("inference".into(), Value::Object(inf));
+    }
+    if !tr.is_empty() {
+        obj.insert("training".into(), Value::Object(tr));
+    }
     let cfg: C = serde_json::from_value(value).map_err(|e| bad(e.to_string()))?;
     // An override the model does not know (a typo) is an error, not silently ignored.
     if let Value::Object(o) = inference {
@@ -269,7 +275,36 @@ pub fn load_weights(varmap: &VarMap, path: &Path) -> Result<()> {
     vm.load(path).map_err(|e| Error::CorruptWeights {
         path: path.to_path_buf(),
         reason: e.to_string(),
-    })
+    })?;
+    // Non-finite weights would surface later as "point 0 is not finite", blaming the input: name them here.
+    // BatchNorm running statistics are left out: they are buffers, not learned weights, and the bundled fusion
+    // checkpoints carry NaN ones in `refiner.mesh_head` (validation ran single pairs in train mode; see
+    // docs/bad-input.md) — refusing them would refuse every bundled tracker.
+    let data = vm
+        .data()
+        .lock()
+        .map_err(|_| Error::invalid("weights lock poisoned"))?;
+    let mut names: Vec<&String> = data
+        .keys()
+        .filter(|k| !k.ends_with("running_mean") && !k.ends_with("running_var"))
+        .collect();
+    names.sort();
+    for name in names {
+        let finite = data[name]
+            .as_tensor()
+            .flatten_all()?
+            .to_dtype(candle_core::DType::F32)?
+            .to_vec1::<f32>()?
+            .iter()
+            .all(|x| x.is_finite());
+        if !finite {
+            return Err(Error::CorruptWeights {
+                path: path.to_path_buf(),
+                reason: format!("tensor {name} holds NaN or infinite values"),
+            });
+        }
+    }
+    Ok(())
 }
 
 /// Builds a model from a checkpoint by name or path ([`resolve`]): parses its config (checking the `"model"`
@@ -425,6 +460,7 @@ pub fn resolve_with(
         // A failed download is the error the user needs (network, auth, missing repo), not "not found".
         return complete(download(&repo_id, revision, cache)?);
     }
+    #[cfg(not(feature = "hub-download"))]
     Err(Error::CheckpointNotFound {
         name: name_or_path.to_string(),
         searched,

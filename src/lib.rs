@@ -49,6 +49,7 @@ pub mod hub;
 pub mod metrics;
 pub mod models;
 pub mod nn;
+pub mod output;
 pub mod synth;
 pub mod track;
 pub mod train;

@@ -24,7 +24,9 @@
 //! # Ok::<(), gaptdar::Error>(())
 //! ```
 
-use crate::contracts::{Observation, PairSizes, PoseTracker, Prediction, NUM_PRESAMPLE};
+use crate::contracts::{
+    Observation, PairSizes, PoseTracker, Prediction, MAX_PER_FRAME, NUM_PRESAMPLE,
+};
 use crate::data::sample::{keep_frames, sample_frame, NocsNoise, SampledFrame, SurfaceSamples};
 use crate::data::{Dataset, Frame, Video};
 use crate::geom::knn::NearestNeighbors;
@@ -70,6 +72,35 @@ pub struct TrackOptions {
 }
 
 impl TrackOptions {
+    /// Checks every option (a typed error naming it): what [`track_video`] does before any work, and what a
+    /// caller can do before generating or reading data.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::invalid(format!("tracking options: {m}")));
+        NocsNoise::level(self.noise_level)?;
+        if !(self.frame_keep > 0.0 && self.frame_keep <= 1.0) {
+            return bad(format!(
+                "frame-keep ratio must be in (0, 1], got {}",
+                self.frame_keep
+            ));
+        }
+        for (name, v) in [
+            ("points", self.num_points),
+            ("mesh queries", self.num_mesh_queries),
+            ("presampled points", self.num_presample),
+        ] {
+            if v == 0 || v > MAX_PER_FRAME {
+                return bad(format!("{v} {name} per frame (1 to {MAX_PER_FRAME})"));
+            }
+        }
+        if !(self.voxel_size > 0.0 && self.voxel_size <= 1.0) {
+            return bad(format!(
+                "voxel size {} m must be in (0, 1]",
+                self.voxel_size
+            ));
+        }
+        Ok(())
+    }
+
     /// These options with a tracker's per-frame sizes (points, queries, voxel, presample).
     pub fn with_sizes(self, sizes: PairSizes) -> Self {
         TrackOptions {
@@ -211,6 +242,7 @@ pub fn track_video(
     tracker: &mut dyn PoseTracker,
     opts: &TrackOptions,
 ) -> Result<TrackRun> {
+    opts.validate()?;
     let frames = tracked_frames(ds, video, opts)?;
     if frames.len() < 2 {
         return Err(Error::invalid(format!(

@@ -103,7 +103,7 @@ pub fn plane_panel(view: &crate::contracts::PlaneView, mesh_nocs: &[[f32; 3]]) -
 pub fn surface_panel(surface: &crate::contracts::Surface, cam: &Camera) -> RgbImage {
     let mut img = RgbImage::from_pixel(PANEL_W, PANEL_H, Rgb([255, 255, 255]));
     let m = surface;
-    if m.faces.is_empty() || surface.nocs.len() != m.verts.len() {
+    if m.faces.is_empty() || m.nocs.len() != m.verts.len() {
         return img;
     }
     let g = render::rasterize(cam, &m.verts, &m.faces);

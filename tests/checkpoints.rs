@@ -118,3 +118,18 @@ fn garmentnets_shirt_meets_its_thresholds_and_draws_its_surface() {
     let drawn = img.pixels().filter(|p| p.0 != [255, 255, 255]).count();
     assert!(drawn > 200, "{drawn} pixels drawn");
 }
+
+#[test]
+fn gaptdar_and_garmentnets_shirt_are_their_tiny_presets() {
+    // Both were trained with `Config::tiny()` and stored in the flat (pre-split) config.json layout.
+    let gd: gaptdar::models::gaptdar::Config = gaptdar::hub::resolve("gaptdar-shirt")
+        .unwrap()
+        .config()
+        .unwrap();
+    assert_eq!(gd, gaptdar::models::gaptdar::Config::tiny());
+    let gn: gaptdar::models::garmentnets::Config = gaptdar::hub::resolve("garmentnets-shirt")
+        .unwrap()
+        .config()
+        .unwrap();
+    assert_eq!(gn, gaptdar::models::garmentnets::Config::tiny());
+}

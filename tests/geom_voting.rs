@@ -1,4 +1,4 @@
-//! Voting aggregation and losses (`gaptdar::geom::voting`) against naive per-point loops, the GT round trip
+//! Voting aggregation and losses (`gaptdar::models::gaptdar::voting`) against naive per-point loops, the GT round trip
 //! (perfect votes give back the GT plane), and f64 finite-difference gradients.
 
 mod nn_common;

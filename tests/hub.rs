@@ -280,3 +280,55 @@ fn older_flat_config_json_loads() {
         "{e}"
     );
 }
+
+#[test]
+fn split_configs_may_leave_sections_out_or_partial() {
+    // A config.json in the new layout without training.json (or with a partial one) takes the model's defaults.
+    use gaptdar::models::gaptdar::{Config, Projection};
+    let dir = tempfile::tempdir().unwrap();
+    let mut arch = serde_json::to_value(Config::tiny()).unwrap();
+    arch.as_object_mut().unwrap().remove("inference");
+    std::fs::write(
+        dir.path().join("config.json"),
+        serde_json::to_string(&arch).unwrap(),
+    )
+    .unwrap();
+    let ck = Checkpoint {
+        dir: dir.path().to_path_buf(),
+    };
+    let c: Config = ck.config().unwrap();
+    assert_eq!(c.inference, Default::default());
+    assert_eq!(c.training, Default::default());
+    std::fs::write(dir.path().join("training.json"), r#"{"heat_sigma": 0.07}"#).unwrap();
+    let c: Config = ck
+        .config_with(&serde_json::json!({"projection": "svd"}))
+        .unwrap();
+    assert_eq!(c.training.heat_sigma, 0.07);
+    let defaults = gaptdar::models::gaptdar::TrainingSettings::default();
+    assert_eq!(c.training.gt_plane_candidates, defaults.gt_plane_candidates);
+    assert_eq!(c.inference.projection, Projection::Svd);
+}
+
+#[test]
+fn non_finite_weights_are_named_on_load() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny(8);
+    let (vm, _) = build(&cfg);
+    // Poison one tensor and save the checkpoint.
+    {
+        let data = vm.data().lock().unwrap();
+        let w = &data["head.weight"];
+        let bad = (w.as_tensor() * f64::NAN).unwrap();
+        w.set(&bad).unwrap();
+    }
+    save(dir.path(), &cfg, &vm, "card").unwrap();
+    let ck = Checkpoint {
+        dir: dir.path().to_path_buf(),
+    };
+    let (vm2, _) = build(&cfg);
+    let e = ck.load_weights(&vm2).unwrap_err();
+    assert!(
+        matches!(&e, Error::CorruptWeights { reason, .. } if reason.contains("head.weight") && reason.contains("NaN")),
+        "{e}"
+    );
+}

@@ -130,25 +130,30 @@ fn bad_meshes_get_typed_errors_naming_the_cause() {
 
     let g = template();
     let good = g.canonical_mesh();
-    // Non-manifold: a third face on an existing edge.
+    // What mesh tools mend is repaired on import, and said (docs/bad-input.md): a third face on an existing edge
+    // is dropped, and so is a degenerate face of three collinear vertices.
+    let opts = gaptdar::geom::repair::RepairOptions::default();
     let mut nm = good.clone();
     let f0 = nm.faces[0];
     nm.verts.push([0.0, 0.3, 0.3]);
     nm.faces.push([f0[0], f0[1], (nm.verts.len() - 1) as u32]);
-    assert!(is_invalid(
-        &Garment::from_mesh(&nm, Category::Skirt, 'y').unwrap_err(),
-        "non-manifold edge"
-    ));
-    // Degenerate face: three collinear vertices.
+    let (g_nm, r) = Garment::from_mesh_with(&nm, Category::Skirt, 'y', &opts).unwrap();
+    assert_eq!(
+        (r.non_manifold_faces, g_nm.faces.len()),
+        (1, good.faces.len()),
+        "{r}"
+    );
     let mut dg = good.clone();
     let b = dg.verts.len() as u32;
     dg.verts
         .extend([[0.0, 0.2, 0.3], [0.05, 0.2, 0.3], [0.1, 0.2, 0.3]]);
     dg.faces.push([b, b + 1, b + 2]);
-    assert!(is_invalid(
-        &Garment::from_mesh(&dg, Category::Skirt, 'y').unwrap_err(),
-        "degenerate face"
-    ));
+    let (g_dg, r) = Garment::from_mesh_with(&dg, Category::Skirt, 'y', &opts).unwrap();
+    assert_eq!(
+        (r.degenerate_faces, g_dg.faces.len()),
+        (1, good.faces.len()),
+        "{r}"
+    );
     // Too big for the category box (a skirt in centimetres).
     let cm = TriMesh {
         verts: good.verts.iter().map(|v| geom::scale(*v, 100.0)).collect(),

@@ -11,6 +11,25 @@ use gaptdar::data::{Category, Task};
 use gaptdar::models::ModelKind;
 use std::sync::LazyLock;
 
+/// Runs an example's body. On error: one line `error: <what failed>: <cause>: …` on stderr (the whole cause chain,
+/// no backtrace — set `GAPTDAR_BACKTRACE=1` for one) and exit code 1. `RUST_BACKTRACE` alone does not turn user
+/// errors into backtraces (anyhow would print one whenever it is set); panics still honour it.
+pub fn run(body: impl FnOnce() -> Result<()>) -> std::process::ExitCode {
+    match body() {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            if std::env::var_os("GAPTDAR_BACKTRACE").is_some_and(|v| v != "0") {
+                eprintln!("{}", e.backtrace());
+            }
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+#[allow(unused_imports)]
+pub use gaptdar::output::OutDir;
+
 /// The GPU when the crate is built with CUDA and one is present (unless `cpu`), else the CPU; printed once.
 pub fn device(cpu: bool) -> Result<Device> {
     let dev = if cpu {
@@ -72,17 +91,19 @@ value_enum!(
     ModelKind::name
 );
 value_enum!(
-    /// `--category`: shirt, pants, top, skirt (or VR-Folding's names Tshirt, Trousers, Top, Skirt).
+    /// `--category`: shirt, pants, top, skirt (or VR-Folding's names tshirt, trousers; give the argument
+    /// `ignore_case = true` so that `Tshirt` matches too).
     CategoryArg(Category),
     Category::ALL,
     Category::slug,
-    |c| vec![c.dataset_name()]
+    |c| c.names()[1..].to_vec()
 );
 value_enum!(
-    /// `--task`: folding, flattening.
+    /// `--task`: folding, flattening (or fold, flatten).
     TaskArg(Task),
     Task::ALL,
-    Task::name
+    Task::name,
+    |t| t.names()[1..].to_vec()
 );
 
 /// `--preset`: the model's `Config::tiny()` (CPU) or `Config::paper()` (the released sizes).
@@ -121,6 +142,17 @@ pub fn tracing(on: bool) -> Tracing {
         .init();
     eprintln!("tracing: spans go to trace-*.json in the working directory");
     Tracing(Some(guard))
+}
+
+/// The per-frame sizes the non-learned baseline tracks at (the tiny presets': 1000 points, 2000 queries, 5 mm
+/// voxels), where a tracker has none of its own.
+pub fn baseline_sizes(opts: gaptdar::track::TrackOptions) -> gaptdar::track::TrackOptions {
+    gaptdar::track::TrackOptions {
+        num_points: 1000,
+        num_mesh_queries: 2000,
+        voxel_size: 0.005,
+        ..opts
+    }
 }
 
 /// `--inference '{"key": value, ...}'`: the JSON object of inference overrides (`Null` when not given).

@@ -39,6 +39,16 @@ impl Category {
         }
     }
 
+    /// Every lower-case spelling [`FromStr`] accepts (matched case-insensitively), the slug first.
+    pub fn names(self) -> &'static [&'static str] {
+        match self {
+            Category::Shirt => &["shirt", "tshirt", "t-shirt"],
+            Category::Pants => &["pants", "trousers"],
+            Category::Top => &["top"],
+            Category::Skirt => &["skirt"],
+        }
+    }
+
     /// The lowercase name used in checkpoint ids (`gaptdar-shirt`).
     pub fn slug(self) -> &'static str {
         match self {
@@ -61,13 +71,11 @@ impl FromStr for Category {
     /// assert!("hat".parse::<Category>().is_err());
     /// ```
     fn from_str(s: &str) -> Result<Self> {
-        match s.to_ascii_lowercase().as_str() {
-            "shirt" | "tshirt" | "t-shirt" => Ok(Category::Shirt),
-            "pants" | "trousers" => Ok(Category::Pants),
-            "top" => Ok(Category::Top),
-            "skirt" => Ok(Category::Skirt),
-            _ => Err(Error::UnknownCategory(s.to_string())),
-        }
+        let lower = s.to_ascii_lowercase();
+        Category::ALL
+            .into_iter()
+            .find(|c| c.names().contains(&lower.as_str()))
+            .ok_or_else(|| Error::UnknownCategory(s.to_string()))
     }
 }
 
@@ -91,6 +99,14 @@ impl Task {
     /// Both tasks.
     pub const ALL: [Task; 2] = [Task::Folding, Task::Flattening];
 
+    /// Every lower-case spelling [`FromStr`] accepts (matched case-insensitively), the name first.
+    pub fn names(self) -> &'static [&'static str] {
+        match self {
+            Task::Folding => &["folding", "fold"],
+            Task::Flattening => &["flattening", "flatten"],
+        }
+    }
+
     /// The lower-case name (`folding`, `flattening`), as parsed and printed.
     pub fn name(self) -> &'static str {
         match self {
@@ -103,13 +119,15 @@ impl Task {
 impl FromStr for Task {
     type Err = Error;
     fn from_str(s: &str) -> Result<Self> {
-        match s.to_ascii_lowercase().as_str() {
-            "folding" | "fold" => Ok(Task::Folding),
-            "flattening" | "flatten" => Ok(Task::Flattening),
-            _ => Err(Error::invalid(format!(
-                "unknown task {s:?} (expected folding or flattening)"
-            ))),
-        }
+        let lower = s.to_ascii_lowercase();
+        Task::ALL
+            .into_iter()
+            .find(|t| t.names().contains(&lower.as_str()))
+            .ok_or_else(|| {
+                Error::invalid(format!(
+                    "unknown task {s:?} (expected folding or flattening)"
+                ))
+            })
     }
 }
 

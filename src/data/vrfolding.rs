@@ -378,6 +378,19 @@ impl Dataset {
         }
         let summary = root.join("summary");
         let canonical_aabb = read_aabb(&summary.join("cloth_canonical_aabb_union"))?;
+        // The box maps NOCS to metres: a zero or non-finite one would make every D_nocs 0 or NaN.
+        let sound = (0..3).all(|k| {
+            let (lo, hi) = (canonical_aabb[0][k], canonical_aabb[1][k]);
+            lo.is_finite() && hi.is_finite() && hi > lo
+        });
+        if !sound {
+            return Err(Error::Inconsistent {
+                path: summary.join("cloth_canonical_aabb_union"),
+                reason: format!(
+                    "canonical box {canonical_aabb:?} has a zero, negative or non-finite extent"
+                ),
+            });
+        }
         let cloth_aabb = match read_aabb(&summary.join("cloth_aabb_union")) {
             Ok(a) => Some(a),
             Err(Error::Missing { .. }) => None,
@@ -487,7 +500,7 @@ impl Dataset {
     pub fn read_frame(&self, i: usize) -> Result<Frame> {
         let dir = self.sample_dir(i)?;
         let pc = dir.join("point_cloud");
-        let point = zarr::read_array(&pc.join("point"))?;
+        let point = zarr::read_array_complete(&pc.join("point"))?;
         let n = point.rows_of(3)?;
         let points = point.to_vec3_f32()?;
         let same_rows = |a: &ArrayData, cols: usize| -> Result<()> {
@@ -504,10 +517,10 @@ impl Dataset {
             }
             Ok(())
         };
-        let nocs_a = zarr::read_array(&pc.join("nocs"))?;
+        let nocs_a = zarr::read_array_complete(&pc.join("nocs"))?;
         same_rows(&nocs_a, 3)?;
         let nocs = nocs_a.to_vec3_f32()?;
-        let rgb_a = zarr::read_array(&pc.join("rgb"))?;
+        let rgb_a = zarr::read_array_complete(&pc.join("rgb"))?;
         same_rows(&rgb_a, 3)?;
         let rgb = rgb_a
             .to_u8()?
@@ -533,17 +546,17 @@ impl Dataset {
             Err(e) => return Err(e),
         };
         let m = dir.join("mesh");
-        let verts_a = zarr::read_array(&m.join("cloth_verts"))?;
+        let verts_a = zarr::read_array_complete(&m.join("cloth_verts"))?;
         let v = verts_a.rows_of(3)?;
         let verts = verts_a.to_vec3_f32()?;
-        let nocs_v = zarr::read_array(&m.join("cloth_nocs_verts"))?;
+        let nocs_v = zarr::read_array_complete(&m.join("cloth_nocs_verts"))?;
         if nocs_v.rows_of(3)? != v {
             return Err(Error::Inconsistent {
                 path: nocs_v.path.clone(),
                 reason: format!("{} rows, cloth_verts has {v}", nocs_v.rows_of(3)?),
             });
         }
-        let faces_a = zarr::read_array(&m.join("cloth_faces_tri"))?;
+        let faces_a = zarr::read_array_complete(&m.join("cloth_faces_tri"))?;
         faces_a.rows_of(3)?;
         let mut faces = Vec::new();
         for f in faces_a.to_i64()?.chunks_exact(3) {

@@ -250,13 +250,27 @@ impl ArrayMeta {
             Some("/") => '/',
             Some(other) => return Err(bad(format!("dimension_separator {other:?}"))),
         };
+        let fill_value = obj.get("fill_value").cloned().unwrap_or(Value::Null);
+        match &fill_value {
+            Value::Null | Value::Number(_) | Value::Bool(_) => {}
+            Value::String(s) if ["NaN", "Infinity", "-Infinity"].contains(&s.as_str()) => {}
+            other => return Err(bad(format!("fill_value {other} is not a number"))),
+        }
+        // A chunk is allocated whole when it is missing too: bound it before anything is read.
+        let chunk_bytes = chunks
+            .iter()
+            .try_fold(dtype.size(), |acc, &c| acc.checked_mul(c))
+            .filter(|&n| n <= MAX_CHUNK_BYTES);
+        if chunk_bytes.is_none() {
+            return Err(bad(format!("chunks {chunks:?} are too large")));
+        }
         Ok(ArrayMeta {
             shape,
             chunks,
             dtype,
             big_endian,
             fortran_order,
-            fill_value: obj.get("fill_value").cloned().unwrap_or(Value::Null),
+            fill_value,
             compressor,
             dimension_separator,
         })
@@ -795,8 +809,19 @@ pub struct ArrayData {
     pub path: PathBuf,
 }
 
-/// Reads a whole zarr v2 array from the directory `path`.
+/// Reads a whole zarr v2 array from the directory `path` (missing chunks read as the fill value, as zarr does).
 pub fn read_array(path: &Path) -> Result<ArrayData> {
+    read_array_with(path, false)
+}
+
+/// [`read_array`], but a missing chunk is an error ([`Error::Missing`], kind `"chunk"`) instead of the fill
+/// value: for data that must be there (a frame's points, NOCS, mesh), where a fill of zeros would be a silent
+/// cloud of zeros.
+pub fn read_array_complete(path: &Path) -> Result<ArrayData> {
+    read_array_with(path, true)
+}
+
+fn read_array_with(path: &Path, complete: bool) -> Result<ArrayData> {
     let zarray = path.join(".zarray");
     let json = std::fs::read(&zarray).map_err(|e| match e.kind() {
         std::io::ErrorKind::NotFound => Error::Missing {
@@ -808,6 +833,10 @@ pub fn read_array(path: &Path) -> Result<ArrayData> {
     let meta = ArrayMeta::parse(&json, &zarray)?;
     let bytes = assemble(&meta, path, |chunk_path| match std::fs::read(chunk_path) {
         Ok(b) => Ok(Some(b)),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound && complete => Err(Error::Missing {
+            kind: "chunk",
+            path: chunk_path.to_path_buf(),
+        }),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
         Err(e) => Err(Error::io(chunk_path, e)),
     })?;
@@ -846,7 +875,8 @@ pub fn assemble(
         .map(|(s, c)| s.div_ceil(*c))
         .collect();
     let nchunks: usize = grid.iter().product();
-    if nchunks > (1 << 24) {
+    // Real VR-Folding arrays have a few thousand chunks at most; millions of tiny missing chunks would take minutes.
+    if nchunks > (1 << 20) {
         return Err(Error::InvalidMetadata {
             path: base.to_path_buf(),
             reason: format!("{nchunks} chunks"),

@@ -17,19 +17,7 @@ pub struct NearestNeighbors {
     points: Vec<[f32; 3]>,
 }
 
-/// Fails with a clear error on an empty or non-finite point set.
-pub fn check_points(points: &[[f32; 3]], what: &str) -> Result<()> {
-    if points.is_empty() {
-        return Err(Error::invalid(format!("{what}: empty point set")));
-    }
-    if let Some(i) = points.iter().position(|p| !p.iter().all(|x| x.is_finite())) {
-        return Err(Error::invalid(format!(
-            "{what}: point {i} is not finite ({:?})",
-            points[i]
-        )));
-    }
-    Ok(())
-}
+pub use crate::contracts::check_points;
 
 impl NearestNeighbors {
     /// Builds the tree; the points must be non-empty and finite.

@@ -14,6 +14,7 @@ pub mod local_frame;
 pub mod marching_cubes;
 pub mod plane;
 pub mod prealign;
+pub mod repair;
 pub mod tps;
 pub mod winding;
 
@@ -222,12 +223,27 @@ pub fn check_manifold(mesh: &TriMesh, min_area: f32) -> Result<()> {
 /// Merges vertices closer than `tol` metres (by snapping to a `tol` grid and comparing neighbours), drops faces
 /// that become degenerate by the merge, and drops unreferenced vertices. Returns the welded mesh.
 pub fn weld(mesh: &TriMesh, tol: f32) -> TriMesh {
+    let remap = weld_map(&mesh.verts, tol);
+    let faces: Vec<[u32; 3]> = mesh
+        .faces
+        .iter()
+        .map(|f| f.map(|i| remap[i as usize]))
+        .filter(|f| f[0] != f[1] && f[1] != f[2] && f[0] != f[2])
+        .collect();
+    compact(&TriMesh {
+        verts: mesh.verts.clone(),
+        faces,
+    })
+}
+
+/// For each vertex, the index of the first earlier-or-same vertex within `tol` (metres) of it, in the input
+/// numbering: the welding of [`weld`] without renumbering (mesh repair keeps the input order).
+pub fn weld_map(verts: &[[f32; 3]], tol: f32) -> Vec<u32> {
     let inv = 1.0 / tol.max(1e-9);
     let key = |p: [f32; 3]| -> [i64; 3] { p.map(|c| (c * inv).round() as i64) };
     let mut cells: HashMap<[i64; 3], Vec<u32>> = HashMap::new();
-    let mut remap = vec![u32::MAX; mesh.verts.len()];
-    let mut kept: Vec<[f32; 3]> = Vec::new();
-    for (i, &p) in mesh.verts.iter().enumerate() {
+    let mut remap = vec![u32::MAX; verts.len()];
+    for (i, &p) in verts.iter().enumerate() {
         let k = key(p);
         let mut found = None;
         'search: for dx in -1..=1 {
@@ -235,7 +251,7 @@ pub fn weld(mesh: &TriMesh, tol: f32) -> TriMesh {
                 for dz in -1..=1 {
                     if let Some(list) = cells.get(&[k[0] + dx, k[1] + dy, k[2] + dz]) {
                         for &j in list {
-                            if dist(kept[j as usize], p) <= tol {
+                            if dist(verts[j as usize], p) <= tol {
                                 found = Some(j);
                                 break 'search;
                             }
@@ -244,21 +260,12 @@ pub fn weld(mesh: &TriMesh, tol: f32) -> TriMesh {
                 }
             }
         }
-        let j = found.unwrap_or_else(|| {
-            kept.push(p);
-            let j = (kept.len() - 1) as u32;
-            cells.entry(k).or_default().push(j);
-            j
+        remap[i] = found.unwrap_or_else(|| {
+            cells.entry(k).or_default().push(i as u32);
+            i as u32
         });
-        remap[i] = j;
     }
-    let faces: Vec<[u32; 3]> = mesh
-        .faces
-        .iter()
-        .map(|f| f.map(|i| remap[i as usize]))
-        .filter(|f| f[0] != f[1] && f[1] != f[2] && f[0] != f[2])
-        .collect();
-    compact(&TriMesh { verts: kept, faces })
+    remap
 }
 
 /// Drops vertices no face references, renumbering faces.

@@ -44,7 +44,7 @@ pub const MODEL_NAME: &str = "garmenttracking";
 
 /// How a GarmentTracking checkpoint tracks (inference options; `config.json`'s `"inference"`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-pub struct Inference {
+pub struct InferenceOptions {
     /// How the point-NOCS logits are decoded.
     #[serde(flatten)]
     pub decoding: NocsDecoding,
@@ -52,15 +52,16 @@ pub struct Inference {
 
 /// How GarmentTracking trains (`training.json`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct Training {
+#[serde(default)]
+pub struct TrainingSettings {
     /// Loss weights: CE, refined CE, mesh NOCS MSE, warp MSE.
     pub loss_weights: [f64; 4],
 }
 
-impl Default for Training {
+impl Default for TrainingSettings {
     /// The released code's weights.
     fn default() -> Self {
-        Training {
+        TrainingSettings {
             loss_weights: [1.0, 1.0, 10.0, 10.0],
         }
     }
@@ -107,10 +108,10 @@ pub struct Config {
     pub warp_base_sigma: f32,
     /// Inference options.
     #[serde(default)]
-    pub inference: Inference,
+    pub inference: InferenceOptions,
     /// Training settings (`training.json`, not `config.json`).
     #[serde(default, skip_serializing)]
-    pub training: Training,
+    pub training: TrainingSettings,
 }
 
 impl ModelConfig for Config {
@@ -140,8 +141,8 @@ impl Config {
             canonical_yaw: false,
             warp_base_knn: 0,
             warp_base_sigma: default_warp_base_sigma(),
-            inference: Inference::default(),
-            training: Training::default(),
+            inference: InferenceOptions::default(),
+            training: TrainingSettings::default(),
         }
     }
 
@@ -169,14 +170,14 @@ impl Config {
             canonical_yaw: true,
             warp_base_knn: 8,
             warp_base_sigma: default_warp_base_sigma(),
-            inference: Inference {
+            inference: InferenceOptions {
                 decoding: NocsDecoding {
                     soft_decode_window: 2,
                     tracked_nocs_head: NocsHead::Ensemble,
                     report_decode_window: None,
                 },
             },
-            training: Training::default(),
+            training: TrainingSettings::default(),
         }
     }
 
@@ -431,7 +432,7 @@ impl GarmentTracking {
     }
 
     /// Replaces the inference options (the weights do not depend on them).
-    pub fn set_inference(&mut self, inference: Inference) -> Result<()> {
+    pub fn set_inference(&mut self, inference: InferenceOptions) -> Result<()> {
         inference
             .decoding
             .check(MODEL_NAME, self.cfg.fusion.nocs_bins)?;

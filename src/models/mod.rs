@@ -38,7 +38,7 @@ impl ModelKind {
     ];
 
     /// The name in `config.json`'s `"model"` field, checkpoint names (`<name>-<category>`) and reports.
-    pub fn name(self) -> &'static str {
+    pub const fn name(self) -> &'static str {
         match self {
             ModelKind::GaptDar => gaptdar::MODEL_NAME,
             ModelKind::GarmentTracking => garmenttracking::MODEL_NAME,
@@ -79,10 +79,10 @@ pub const NN_PROPAGATION: &str = "nn-propagation";
 
 /// The names of [`ModelKind::ALL`]: the models [`load_tracker`] knows, plus the non-learned baseline.
 pub const MODELS: &[&str] = &[
-    gaptdar::MODEL_NAME,
-    garmenttracking::MODEL_NAME,
-    garmentnets::MODEL_NAME,
-    NN_PROPAGATION,
+    ModelKind::ALL[0].name(),
+    ModelKind::ALL[1].name(),
+    ModelKind::ALL[2].name(),
+    ModelKind::ALL[3].name(),
 ];
 
 /// A tracker from a checkpoint name or path (`hub::resolve`), or the non-learned `nn-propagation` baseline.

@@ -13,7 +13,7 @@ pub struct NearestNeighborTracker;
 
 impl PoseTracker for NearestNeighborTracker {
     fn name(&self) -> &str {
-        "nn-propagation"
+        super::NN_PROPAGATION
     }
 
     fn step(&mut self, obs: &Observation) -> Result<Prediction> {

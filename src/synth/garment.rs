@@ -11,12 +11,17 @@ use rand_chacha::ChaCha8Rng;
 use spade::{ConstrainedDelaunayTriangulation, Point2, Triangulation};
 
 use crate::data::Category;
+use crate::geom::repair::{RepairOptions, RepairReport};
 use crate::geom::{self, TriMesh};
 use crate::{Error, Result};
 
 /// Largest vertex count the simulator accepts (a user mesh above this is refused: the solver's cost and the
 /// rasteriser's are linear in it, and VR-Folding's own simulation meshes have ≈1.7k particles).
 pub const MAX_SIM_VERTICES: usize = 12_000;
+
+/// The fewest faces a user mesh may have after repair: fewer cannot bend into a fold (the templates have
+/// thousands).
+pub const MIN_SIM_FACES: usize = 50;
 
 /// The constant canonical box per category, `[min, max]` in metres, that maps canonical positions to NOCS
 /// (GarmentNets convention: `nocs = (p − centre) / longest_edge + 0.5`). It contains every instance the
@@ -721,11 +726,28 @@ impl Garment {
         Ok(g)
     }
 
-    /// Uses a user's rest-pose mesh (metres) as the garment: welded, checked (manifold, no degenerate faces, at
-    /// most [`MAX_SIM_VERTICES`] vertices, inside the category box after centring), with `up` the mesh's up axis
-    /// (`'y'` or `'z'`). NOCS come from the category box, so they are comparable with the templates'.
+    /// Uses a user's rest-pose mesh (metres) as the garment: repaired with the default options
+    /// ([`geom::repair::repair`]), checked (at most [`MAX_SIM_VERTICES`] vertices, inside the category box after
+    /// centring), with `up` the mesh's up axis (`'y'` or `'z'`). NOCS come from the category box, so they are
+    /// comparable with the templates'.
     pub fn from_mesh(mesh: &TriMesh, category: Category, up: char) -> Result<Garment> {
-        let mut m = geom::weld(mesh, 1e-6);
+        Self::from_mesh_with(mesh, category, up, &RepairOptions::default()).map(|(g, _)| g)
+    }
+
+    /// [`Garment::from_mesh`] with explicit repair options, and what the repair did.
+    pub fn from_mesh_with(
+        mesh: &TriMesh,
+        category: Category,
+        up: char,
+        repair: &RepairOptions,
+    ) -> Result<(Garment, RepairReport)> {
+        let (mut m, report) = geom::repair::repair(mesh, repair)?;
+        if m.faces.len() < MIN_SIM_FACES {
+            return Err(Error::invalid(format!(
+                "garment mesh has {} faces after repair; a garment needs at least {MIN_SIM_FACES} to fold",
+                m.faces.len()
+            )));
+        }
         if m.verts.len() > MAX_SIM_VERTICES {
             return Err(Error::invalid(format!(
                 "garment mesh has {} vertices after welding; the simulator takes at most {MAX_SIM_VERTICES}",
@@ -742,7 +764,6 @@ impl Garment {
                 )))
             }
         }
-        geom::check_manifold(&m, 1e-10)?;
         let bb = geom::aabb(&m.verts).ok_or_else(|| Error::invalid("empty garment mesh"))?;
         let shift = [
             -0.5 * (bb[0][0] + bb[1][0]),
@@ -753,10 +774,23 @@ impl Garment {
         let cbox = canonical_box(category);
         let size = [0, 1, 2].map(|k| bb[1][k] - bb[0][k]);
         let room = [0, 1, 2].map(|k| cbox[1][k] - cbox[0][k]);
-        if (0..3).any(|k| size[k] > room[k] - 0.04 + 1e-6) || cbox[1][1] < size[1] {
+        let fits = |scale: f32| {
+            !((0..3).any(|k| scale * size[k] > room[k] - 0.04 + 1e-6)
+                || cbox[1][1] < scale * size[1])
+        };
+        if !fits(1.0) {
+            // The obvious unit mistakes: centimetres or millimetres read as metres.
+            let hint = match [(0.01, "centimetres"), (0.001, "millimetres")]
+                .into_iter()
+                .find(|&(s, _)| fits(s) && (0..3).all(|k| s * size[k] > 0.05 * room[k]))
+            {
+                Some((s, unit)) => {
+                    format!("it looks like {unit}: scale it by {s} (generate --scale {s})")
+                }
+                None => "is it in metres, with the right --up axis?".to_string(),
+            };
             return Err(Error::invalid(format!(
-                "garment mesh extent {:.3}×{:.3}×{:.3} m does not fit the {} box {:.2}×{:.2}×{:.2} m \
-                 (is it in metres, with the right --up axis?)",
+                "garment mesh extent {:.3}×{:.3}×{:.3} m does not fit the {} box {:.2}×{:.2}×{:.2} m ({hint})",
                 size[0],
                 size[1],
                 size[2],
@@ -805,26 +839,29 @@ impl Garment {
             .map(|e| geom::dist(canonical[e[0] as usize], canonical[e[1] as usize]))
             .sum::<f32>()
             / edges.len() as f32;
-        Ok(Garment {
-            category,
-            name: "user_mesh".into(),
-            rest: canonical.clone(),
-            pattern,
-            nocs,
-            face_panel: vec![0; m.faces.len()],
-            faces: m.faces,
-            keypoints: Keypoints {
-                body_half_width: 0.5 * (hem[1][0] - hem[0][0]).abs().max(0.05),
-                length: h,
-                hem,
-                top,
-                cuffs,
+        Ok((
+            Garment {
+                category,
+                name: "user_mesh".into(),
+                rest: canonical.clone(),
+                pattern,
+                nocs,
+                face_panel: vec![0; m.faces.len()],
+                faces: m.faces,
+                keypoints: Keypoints {
+                    body_half_width: 0.5 * (hem[1][0] - hem[0][0]).abs().max(0.05),
+                    length: h,
+                    hem,
+                    top,
+                    cuffs,
+                },
+                // A worn garment has two layers over most of its surface; half its area is the flat footprint.
+                flat_area: 0.5 * area,
+                edge_length,
+                canonical,
             },
-            // A worn garment has two layers over most of its surface; half its area is the flat footprint.
-            flat_area: 0.5 * area,
-            edge_length,
-            canonical,
-        })
+            report,
+        ))
     }
 
     /// Vertex count.

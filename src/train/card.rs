@@ -24,6 +24,8 @@ pub struct CardInfo<'a> {
     pub parameters: usize,
     /// What it ran on (e.g. `CPU, 2 threads`).
     pub hardware: String,
+    /// The training settings (`training.json`, compact JSON), quoted in the card.
+    pub training: String,
     /// Test-split metrics of this checkpoint, from this run.
     pub metrics: Option<&'a crate::metrics::Summary>,
     /// How the metrics were measured (split, videos, GT protocol, options).
@@ -98,6 +100,9 @@ pub fn model_card(c: &CardInfo) -> String {
                 .join(", ");
             s += "\n\n";
         }
+    }
+    if !c.training.is_empty() {
+        s += &format!("Training settings (`training.json`): `{}`\n\n", c.training);
     }
     s += "## Metrics\n\n";
     match c.metrics {

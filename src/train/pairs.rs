@@ -2,9 +2,10 @@
 
 use super::targets::{volume_targets, Targets};
 use crate::contracts::{PairBatch, PairSizes};
-use crate::data::sample::{rotate_y, sample_frame, NocsNoise, SurfaceSamples};
+use crate::data::sample::{sample_frame, NocsNoise, SurfaceSamples};
 use crate::data::vrfolding::parse_sample_key;
 use crate::data::Dataset;
+use crate::geom::rotate_y;
 use crate::{Error, Result};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -156,7 +157,6 @@ pub fn pair_batch_with(
         gt_nocs2: s2.gt_nocs,
         gt_mesh_nocs,
         gt_mesh_points,
-        keys2: vec![f2.key.clone()],
         gt_planes,
     })
 }

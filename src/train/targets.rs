@@ -1,7 +1,7 @@
 //! Training targets beyond the pair's own points, built in one place for every model, by the trainer, never
 //! inside a model's forward: GarmentNets' winding-number queries ([`volume_targets`], from the instance's
 //! winding-number volume, which `Dataset::winding_volume` reads or computes and caches) and GaPT-DAR's
-//! ground-truth planes ([`Targets::planes`], the plane of least lost area, cached per frame and per instance).
+//! ground-truth planes ([`Targets::planes`], the plane of least lost area, cached per frame and per video).
 //! What a pair needs is said by the model's [`crate::contracts::PairSizes`].
 
 use std::collections::HashMap;
@@ -46,7 +46,8 @@ pub fn volume_targets(
 }
 
 /// The trainer's target builder: caches the GT planes across pairs (a plane search costs tens of milliseconds per
-/// mesh; frames repeat across steps and the rest mesh is one per instance).
+/// mesh; frames repeat across steps and the rest mesh is one per video). [`crate::train::pair_batch`] and
+/// [`crate::train::pair_batch_between`] make a fresh one per call; [`crate::train::train`] keeps one for the run.
 #[derive(Debug, Default)]
 pub struct Targets {
     planes: Mutex<HashMap<String, Plane>>,
@@ -60,8 +61,8 @@ impl Targets {
 
     /// The GT planes of frame `key`, whose complete mesh (as stored, task space and NOCS) is `mesh`: the
     /// task-space plane turned by the pair's augmentation `y_rotation` (radians about Y), and the rest plane.
-    /// Cached: the observed plane by frame key, the rest plane by video (the key without its frame number; the
-    /// rest mesh is fixed per instance).
+    /// Cached (with the search settings): the observed plane by frame key, the rest plane by video (the key
+    /// without its frame number; the rest mesh is fixed per instance, so per video too).
     pub fn planes(
         &self,
         key: &str,
@@ -73,20 +74,26 @@ impl Targets {
             candidates: search.candidates,
             resolution: search.resolution,
         };
-        let video_key = format!("rest:{}", key.rsplit_once('_').map_or(key, |k| k.0));
-        let observed = self.plane(key, &mesh.verts, &mesh.faces, &opts)?;
-        let rest = self.plane(&video_key, &mesh.nocs_verts, &mesh.faces, &opts)?;
-        let turned = Plane::new(
-            rotate_y(&[observed.normal()], y_rotation)[0],
-            rotate_y(&[observed.pivot()], y_rotation)[0],
+        // The search settings are part of the key: one cache may serve models that search differently.
+        let tag = format!("{}x{}", search.candidates, search.resolution);
+        let video = key.rsplit_once('_').map_or(key, |k| k.0);
+        let observed = self.plane(&format!("{tag}:{key}"), &mesh.verts, &mesh.faces, &opts)?;
+        let rest = self.plane(
+            &format!("{tag}:rest:{video}"),
+            &mesh.nocs_verts,
+            &mesh.faces,
+            &opts,
         )?;
-        let target = |p: &Plane| PlaneTarget {
-            normal: p.normal(),
-            pivot: p.pivot(),
-        };
+        // Turned, not re-normalised: the model builds the checked plane from these numbers once.
         Ok(PairPlanes {
-            observed: target(&turned),
-            rest: target(&rest),
+            observed: PlaneTarget {
+                normal: rotate_y(&[observed.normal()], y_rotation)[0],
+                pivot: rotate_y(&[observed.pivot()], y_rotation)[0],
+            },
+            rest: PlaneTarget {
+                normal: rest.normal(),
+                pivot: rest.pivot(),
+            },
         })
     }
 

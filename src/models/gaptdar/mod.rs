@@ -96,23 +96,33 @@ pub struct LossWeights {
 /// How a GaPT-DAR checkpoint tracks (inference options; `config.json`'s `"inference"`): the fusion stage's
 /// decoding and the ablation switches of Table 2 and Fig. 4, which one checkpoint serves.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-pub struct Inference {
+pub struct InferenceOptions {
     /// How the point-NOCS logits are decoded.
     #[serde(flatten)]
     pub decoding: NocsDecoding,
     /// How the projection planes are found.
+    #[serde(default = "voting")]
     pub projection: Projection,
     /// How the queries reach task space.
+    #[serde(default = "tps2d")]
     pub deformation: Deformation,
 }
 
-impl Default for Inference {
+fn voting() -> Projection {
+    Projection::Voting
+}
+
+fn tps2d() -> Deformation {
+    Deformation::Tps2d
+}
+
+impl Default for InferenceOptions {
     /// The paper's model: voting planes, TPS in 2D; the released decoding.
     fn default() -> Self {
-        Inference {
+        InferenceOptions {
             decoding: NocsDecoding::default(),
-            projection: Projection::Voting,
-            deformation: Deformation::Tps2d,
+            projection: voting(),
+            deformation: tps2d(),
         }
     }
 }
@@ -123,7 +133,8 @@ fn yes() -> bool {
 
 /// How GaPT-DAR trains (`training.json`): loss weights, the voting targets' σ, the GT plane search.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Training {
+#[serde(default)]
+pub struct TrainingSettings {
     /// σ of the heat targets, metres.
     pub heat_sigma: f32,
     /// Train the direct3d head alongside tps2d (on detached features), so one checkpoint serves both arms of
@@ -138,10 +149,10 @@ pub struct Training {
     pub loss_weights: LossWeights,
 }
 
-impl Training {
+impl TrainingSettings {
     /// The paper preset's settings (1024 candidate normals on a 128² raster).
     pub fn paper() -> Self {
-        Training {
+        TrainingSettings {
             heat_sigma: 0.05,
             aux_direct_head: true,
             gt_plane_candidates: 1024,
@@ -152,17 +163,17 @@ impl Training {
 
     /// The CPU preset's: 256 directions (≈ 9° apart) on a 64² raster, ≈ 40 ms per mesh, cached per frame.
     pub fn tiny() -> Self {
-        Training {
+        TrainingSettings {
             gt_plane_candidates: 256,
             gt_plane_resolution: 64,
-            ..Training::paper()
+            ..TrainingSettings::paper()
         }
     }
 }
 
-impl Default for Training {
+impl Default for TrainingSettings {
     fn default() -> Self {
-        Training::paper()
+        TrainingSettings::paper()
     }
 }
 
@@ -194,10 +205,10 @@ pub struct Config {
     pub depth_channels: usize,
     /// Inference options.
     #[serde(default)]
-    pub inference: Inference,
+    pub inference: InferenceOptions,
     /// Training settings (`training.json`, not `config.json`).
     #[serde(default, skip_serializing)]
-    pub training: Training,
+    pub training: TrainingSettings,
 }
 
 impl ModelConfig for Config {
@@ -234,12 +245,13 @@ impl Config {
             regressor_hidden: [512, 256],
             depth_grid: 64,
             depth_channels: 64,
-            inference: Inference::default(),
-            training: Training::paper(),
+            inference: InferenceOptions::default(),
+            training: TrainingSettings::paper(),
         }
     }
 
-    /// The CPU preset on [`FusionConfig::tiny`] (the same fusion stage as `garmenttracking-shirt`).
+    /// The CPU preset on [`FusionConfig::tiny`] (the bundled `gaptdar-shirt` was trained with it; GarmentTracking's
+    /// `tiny()` adds the robust logit prior on top of the same stage).
     pub fn tiny() -> Self {
         Config {
             model: MODEL_NAME.into(),
@@ -251,8 +263,8 @@ impl Config {
             regressor_hidden: [128, 64],
             depth_grid: 32,
             depth_channels: 16,
-            inference: Inference::default(),
-            training: Training::tiny(),
+            inference: InferenceOptions::default(),
+            training: TrainingSettings::tiny(),
         }
     }
 
@@ -424,7 +436,7 @@ impl GaptDar {
     }
 
     /// Replaces the inference options (the weights do not depend on them).
-    pub fn set_inference(&mut self, inference: Inference) -> Result<()> {
+    pub fn set_inference(&mut self, inference: InferenceOptions) -> Result<()> {
         inference
             .decoding
             .check(MODEL_NAME, self.cfg.fusion.nocs_bins)?;

@@ -1,5 +1,5 @@
 //! GarmentNets' configuration in its three parts: the architecture ([`Config`]), the surface extraction
-//! ([`Inference`]) and the training settings ([`Training`]).
+//! ([`InferenceOptions`]) and the training settings ([`TrainingSettings`]).
 
 use super::MODEL_NAME;
 use crate::contracts::{PairSizes, VolumeSampling, NUM_PRESAMPLE};
@@ -11,7 +11,8 @@ use serde::{Deserialize, Serialize};
 
 /// How a GarmentNets checkpoint reconstructs the surface (inference options; `config.json`'s `"inference"`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct Inference {
+#[serde(default)]
+pub struct InferenceOptions {
     /// Grid on which the winding number is decoded for marching cubes (128 in the original).
     pub surface_resolution: usize,
     /// Iso-level of the surface (0.5).
@@ -21,10 +22,10 @@ pub struct Inference {
     pub hole_gradient_threshold: Option<f32>,
 }
 
-impl Inference {
+impl InferenceOptions {
     /// The original's: 128³, level 0.5, hole filter at 0.13.
     pub fn paper() -> Self {
-        Inference {
+        InferenceOptions {
             surface_resolution: 128,
             surface_level: 0.5,
             hole_gradient_threshold: Some(0.13),
@@ -33,33 +34,34 @@ impl Inference {
 
     /// The CPU preset's: 64³, level 0.5, every face kept.
     pub fn tiny() -> Self {
-        Inference {
+        InferenceOptions {
             surface_resolution: 64,
             hole_gradient_threshold: None,
-            ..Inference::paper()
+            ..InferenceOptions::paper()
         }
     }
 }
 
-impl Default for Inference {
+impl Default for InferenceOptions {
     fn default() -> Self {
-        Inference::paper()
+        InferenceOptions::paper()
     }
 }
 
 /// How GarmentNets trains (`training.json`): the winding-number queries and the loss weights.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct Training {
+#[serde(default)]
+pub struct TrainingSettings {
     /// Winding-number training queries per frame.
     pub volume_queries: VolumeSampling,
     /// Loss weights: NOCS CE (stage 1); winding-number MSE and warp MSE (stage 2).
     pub loss_weights: [f64; 3],
 }
 
-impl Training {
+impl TrainingSettings {
     /// The original's: 6000 uniform queries, unit weights.
     pub fn paper() -> Self {
-        Training {
+        TrainingSettings {
             volume_queries: VolumeSampling {
                 count: 6000,
                 near_surface_fraction: 0.0,
@@ -72,7 +74,7 @@ impl Training {
 
     /// The CPU preset's: 2000 queries, half near the surface; warp ×10.
     pub fn tiny() -> Self {
-        Training {
+        TrainingSettings {
             volume_queries: VolumeSampling {
                 count: 2000,
                 near_surface_fraction: 0.5,
@@ -84,9 +86,9 @@ impl Training {
     }
 }
 
-impl Default for Training {
+impl Default for TrainingSettings {
     fn default() -> Self {
-        Training::paper()
+        TrainingSettings::paper()
     }
 }
 
@@ -136,10 +138,10 @@ pub struct Config {
     pub xyz_features: bool,
     /// Inference options.
     #[serde(default)]
-    pub inference: Inference,
+    pub inference: InferenceOptions,
     /// Training settings (`training.json`, not `config.json`).
     #[serde(default, skip_serializing)]
-    pub training: Training,
+    pub training: TrainingSettings,
 }
 
 impl ModelConfig for Config {
@@ -174,8 +176,8 @@ impl Config {
             centered: false,
             canonical_yaw: false,
             xyz_features: false,
-            inference: Inference::paper(),
-            training: Training::paper(),
+            inference: InferenceOptions::paper(),
+            training: TrainingSettings::paper(),
         }
     }
 
@@ -223,8 +225,8 @@ impl Config {
             centered: true,
             canonical_yaw: true,
             xyz_features: true,
-            inference: Inference::tiny(),
-            training: Training::tiny(),
+            inference: InferenceOptions::tiny(),
+            training: TrainingSettings::tiny(),
         }
     }
 
@@ -248,6 +250,13 @@ impl Config {
         if self.nocs_bins < 2 || self.num_points == 0 || self.num_mesh_queries == 0 {
             return bad("bins, points and queries must be positive".into());
         }
+        crate::models::fusion::check_sizes(
+            MODEL_NAME,
+            self.num_points,
+            self.num_mesh_queries,
+            self.nocs_bins,
+            self.voxel_size,
+        )?;
         if self.volume_size < 2 || self.inference.surface_resolution < 2 {
             return bad("volume and surface resolutions must be at least 2".into());
         }

@@ -42,7 +42,7 @@ pub mod volume;
 
 pub use canonical::bin_confidence;
 use canonical::CanonicalNet;
-pub use config::{Config, Inference, Training};
+pub use config::{Config, InferenceOptions, TrainingSettings};
 use volume::VolumeNet;
 
 /// The model name stored in `config.json`.

@@ -183,6 +183,36 @@ pub trait PoseTracker {
     fn set_surface_extraction(&mut self, _on: bool) {}
 }
 
+impl<P: PoseTracker + ?Sized> PoseTracker for &mut P {
+    fn name(&self) -> &str {
+        (**self).name()
+    }
+    fn step(&mut self, obs: &Observation) -> Result<Prediction> {
+        (**self).step(obs)
+    }
+    fn sizes(&self) -> Option<PairSizes> {
+        (**self).sizes()
+    }
+    fn set_surface_extraction(&mut self, on: bool) {
+        (**self).set_surface_extraction(on)
+    }
+}
+
+impl<P: PoseTracker + ?Sized> PoseTracker for Box<P> {
+    fn name(&self) -> &str {
+        (**self).name()
+    }
+    fn step(&mut self, obs: &Observation) -> Result<Prediction> {
+        (**self).step(obs)
+    }
+    fn sizes(&self) -> Option<PairSizes> {
+        (**self).sizes()
+    }
+    fn set_surface_extraction(&mut self, on: bool) {
+        (**self).set_surface_extraction(on)
+    }
+}
+
 /// A plane in task space as plain numbers: unit normal and pivot (a training target; `geom::plane::Plane` is
 /// the checked type the models build from it).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]

@@ -235,6 +235,204 @@ fn gt_query_positions(
     })
 }
 
+/// A tracker and its state — the previous frame's points and NOCS, the tracked mesh queries — for a caller that
+/// feeds frames as they come (a depth camera, a robot's loop): start from a first frame whose NOCS are known,
+/// then [`TrackingSession::update`] with each new frame's points. [`track_video`] is this loop over a stored
+/// video, plus scoring.
+///
+/// ```
+/// use gaptdar::models::NearestNeighborTracker;
+/// use gaptdar::track::TrackingSession;
+/// let first = vec![[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]];
+/// let nocs = vec![[0.2, 0.5, 0.5], [0.8, 0.5, 0.5]];
+/// let queries = vec![[0.25, 0.5, 0.5]];
+/// let mut session = TrackingSession::start(NearestNeighborTracker, first.clone(), vec![[0.5; 3]; 2], nocs, queries)?;
+/// // The garment moved 1 cm along x.
+/// let moved: Vec<[f32; 3]> = first.iter().map(|p| [p[0] + 0.01, p[1], p[2]]).collect();
+/// let step = session.update(moved, vec![[0.5; 3]; 2])?;
+/// assert_eq!(step.prediction.nocs[1], [0.8, 0.5, 0.5]);
+/// assert_eq!(step.prediction.mesh_points, vec![[0.01, 0.0, 0.0]]);
+/// # Ok::<(), gaptdar::Error>(())
+/// ```
+#[derive(Debug)]
+pub struct TrackingSession<T: PoseTracker> {
+    tracker: T,
+    prev_points: Vec<[f32; 3]>,
+    prev_rgb: Vec<[f32; 3]>,
+    prev_nocs: Vec<[f32; 3]>,
+    mesh_nocs: Vec<[f32; 3]>,
+    step: usize,
+    max_refine_mesh_step: usize,
+}
+
+/// What one [`TrackingSession::update`] produced.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SessionStep {
+    /// The tracker's prediction for the new frame.
+    pub prediction: Prediction,
+    /// The mesh query NOCS this step tracked (the refined ones on the steps that refine).
+    pub mesh_nocs: Vec<[f32; 3]>,
+    /// Seconds the tracker's `step` took.
+    pub seconds: f64,
+}
+
+impl<T: PoseTracker> TrackingSession<T> {
+    /// A session whose first frame has `points` (task space, metres), `rgb` (\[0,1\]) and known `nocs` (e.g. from
+    /// registering the canonical mesh to it), tracking the mesh queries `mesh_nocs` (canonical NOCS of the points
+    /// of the complete garment to place, e.g. surface samples of the canonical mesh).
+    pub fn start(
+        tracker: T,
+        points: Vec<[f32; 3]>,
+        rgb: Vec<[f32; 3]>,
+        nocs: Vec<[f32; 3]>,
+        mesh_nocs: Vec<[f32; 3]>,
+    ) -> Result<Self> {
+        let session = TrackingSession {
+            tracker,
+            prev_points: points,
+            prev_rgb: rgb,
+            prev_nocs: nocs,
+            mesh_nocs,
+            step: 0,
+            max_refine_mesh_step: 0,
+        };
+        // The first frame's parts as the first observation will see them.
+        Observation {
+            step: 0,
+            points: &session.prev_points,
+            rgb: &session.prev_rgb,
+            prev_points: &session.prev_points,
+            prev_rgb: &session.prev_rgb,
+            prev_nocs: &session.prev_nocs,
+            mesh_nocs: &session.mesh_nocs,
+            refine_mesh: false,
+        }
+        .validate()?;
+        Ok(session)
+    }
+
+    /// Carries the model's refined mesh NOCS forward for the first `steps` updates (GarmentTracking's protocol
+    /// with noisy first-frame NOCS: 1 for folding, 15 for flattening; 0, the default, for exact ones).
+    pub fn with_mesh_refinement(mut self, steps: usize) -> Self {
+        self.max_refine_mesh_step = steps;
+        self
+    }
+
+    /// Tracks the next frame: its `points` and `rgb` (any count the tracker takes; the fusion models need their
+    /// configured `num_points`, see [`PoseTracker::sizes`]). The prediction's NOCS become the next step's
+    /// previous NOCS.
+    pub fn update(&mut self, points: Vec<[f32; 3]>, rgb: Vec<[f32; 3]>) -> Result<SessionStep> {
+        let refine_mesh = self.step < self.max_refine_mesh_step;
+        let obs = Observation {
+            step: self.step,
+            points: &points,
+            rgb: &rgb,
+            prev_points: &self.prev_points,
+            prev_rgb: &self.prev_rgb,
+            prev_nocs: &self.prev_nocs,
+            mesh_nocs: &self.mesh_nocs,
+            refine_mesh,
+        };
+        obs.validate()?;
+        let t = Instant::now();
+        let prediction = self.tracker.step(&obs)?;
+        let seconds = t.elapsed().as_secs_f64();
+        prediction.check_against(self.tracker.name(), &obs)?;
+        // The queries this step tracked: refined where the model refines, else the carried ones.
+        let tracked = prediction
+            .refined_mesh_nocs
+            .clone()
+            .unwrap_or_else(|| self.mesh_nocs.clone());
+        if refine_mesh {
+            self.mesh_nocs = tracked.clone();
+        }
+        self.prev_nocs = prediction
+            .carried_nocs
+            .clone()
+            .unwrap_or_else(|| prediction.nocs.clone());
+        self.prev_points = points;
+        self.prev_rgb = rgb;
+        self.step += 1;
+        Ok(SessionStep {
+            prediction,
+            mesh_nocs: tracked,
+            seconds,
+        })
+    }
+
+    /// Updates done so far.
+    pub fn steps(&self) -> usize {
+        self.step
+    }
+
+    /// The mesh query NOCS the next update tracks.
+    pub fn mesh_nocs(&self) -> &[[f32; 3]] {
+        &self.mesh_nocs
+    }
+
+    /// The tracker.
+    pub fn tracker(&self) -> &T {
+        &self.tracker
+    }
+
+    /// The tracker, mutably (e.g. to switch surface extraction on).
+    pub fn tracker_mut(&mut self) -> &mut T {
+        &mut self.tracker
+    }
+
+    /// Ends the session, giving the tracker back.
+    pub fn into_tracker(self) -> T {
+        self.tracker
+    }
+}
+
+/// How [`track_video`] starts a video: its first tracked frame sampled, with the NOCS and mesh queries the tracker
+/// is handed.
+#[derive(Debug, Clone)]
+pub struct InitialFrame {
+    /// The first frame's sampled points (and their GT NOCS).
+    pub first: SampledFrame,
+    /// Their NOCS as handed to the tracker: GT, noised at [`TrackOptions::noise_level`].
+    pub nocs: Vec<[f32; 3]>,
+    /// The mesh queries' NOCS as handed to the tracker: canonical surface samples, mesh-scale-noised.
+    pub mesh_nocs: Vec<[f32; 3]>,
+    /// Where the queries sit on the mesh (face, barycentric), for exact GT correspondences.
+    pub queries: SurfaceSamples,
+}
+
+/// The initial frame of `video` as [`track_video`] builds it (seeded by the options' seed and the video id): GT
+/// point NOCS (noised), canonical surface queries (scale-noised).
+pub fn initial_frame(ds: &Dataset, video: &Video, opts: &TrackOptions) -> Result<InitialFrame> {
+    let frames = tracked_frames(ds, video, opts)?;
+    let f0_index = *frames
+        .first()
+        .ok_or_else(|| Error::invalid(format!("video {}: no trackable frame", video.video_id)))?;
+    let vseed = opts.seed ^ video_seed(&video.video_id);
+    let noise = NocsNoise::level(opts.noise_level)?;
+    let f0 = ds.read_frame(f0_index)?;
+    let first = sample_frame(
+        &f0,
+        opts.num_presample,
+        opts.voxel_size,
+        opts.num_points,
+        vseed,
+    )?;
+    let queries = SurfaceSamples::new(
+        &f0.mesh.nocs_verts,
+        &f0.mesh.faces,
+        opts.num_mesh_queries,
+        vseed,
+    )?;
+    let mesh_nocs = noise.apply_mesh(&queries.eval(&f0.mesh.nocs_verts), vseed);
+    let nocs = noise.apply_points(&first.gt_nocs, vseed.wrapping_add(1));
+    Ok(InitialFrame {
+        first,
+        nocs,
+        mesh_nocs,
+        queries,
+    })
+}
+
 /// Tracks one video with `tracker`.
 pub fn track_video(
     ds: &Dataset,
@@ -252,28 +450,22 @@ pub fn track_video(
         )));
     }
     let vseed = opts.seed ^ video_seed(&video.video_id);
-    let noise = NocsNoise::level(opts.noise_level)?;
     let aabb = ds.canonical_aabb();
     let model = tracker.name().to_string();
-
-    // The initial frame: GT point NOCS (noised), canonical surface queries (scale-noised).
-    let f0 = ds.read_frame(frames[0])?;
-    let first = sample_frame(
-        &f0,
-        opts.num_presample,
-        opts.voxel_size,
-        opts.num_points,
-        vseed,
-    )?;
-    let queries = SurfaceSamples::new(
-        &f0.mesh.nocs_verts,
-        &f0.mesh.faces,
-        opts.num_mesh_queries,
-        vseed,
-    )?;
-    let mut mesh_nocs = noise.apply_mesh(&queries.eval(&f0.mesh.nocs_verts), vseed);
-    let mut prev = first.clone();
-    let mut prev_nocs = noise.apply_points(&first.gt_nocs, vseed.wrapping_add(1));
+    let InitialFrame {
+        first,
+        nocs,
+        mesh_nocs,
+        queries,
+    } = initial_frame(ds, video, opts)?;
+    let mut session = TrackingSession::start(
+        tracker,
+        first.points.clone(),
+        first.rgb.clone(),
+        nocs,
+        mesh_nocs,
+    )?
+    .with_mesh_refinement(opts.max_refine_mesh_step);
 
     let mut out = Vec::with_capacity(frames.len() - 1);
     let mut records = Vec::with_capacity(frames.len() - 1);
@@ -288,27 +480,12 @@ pub fn track_video(
             opts.num_points,
             fseed,
         )?;
-        let refine_mesh = step < opts.max_refine_mesh_step;
-        let obs = Observation {
-            step,
-            points: &cur.points,
-            rgb: &cur.rgb,
-            prev_points: &prev.points,
-            prev_rgb: &prev.rgb,
-            prev_nocs: &prev_nocs,
-            mesh_nocs: &mesh_nocs,
-            refine_mesh,
-        };
-        obs.validate()?;
-        let t = Instant::now();
-        let pred = tracker.step(&obs)?;
-        let seconds = t.elapsed().as_secs_f64();
-        pred.check_against(&model, &obs)?;
-        // The queries this step tracked: refined where the model refines, else the carried ones.
-        let tracked_nocs = pred
-            .refined_mesh_nocs
-            .clone()
-            .unwrap_or_else(|| mesh_nocs.clone());
+        debug_assert_eq!(session.steps(), step);
+        let SessionStep {
+            prediction: pred,
+            mesh_nocs: tracked_nocs,
+            seconds,
+        } = session.update(cur.points.clone(), cur.rgb.clone())?;
         let gt_mesh_points = gt_query_positions(opts, &queries, &frame, &tracked_nocs, fseed)?;
         let mut record = FrameRecord::compute(
             &cur.key,
@@ -322,21 +499,13 @@ pub fn track_video(
             record.surface_chamf = Some(surface_chamfer(&s.verts, &s.faces, &frame.mesh, fseed)?);
         }
         records.push(record);
-        if refine_mesh {
-            mesh_nocs = tracked_nocs.clone();
-        }
-        prev_nocs = pred
-            .carried_nocs
-            .clone()
-            .unwrap_or_else(|| pred.nocs.clone());
         out.push(TrackedFrame {
-            input: cur.clone(),
+            input: cur,
             prediction: pred,
             mesh_nocs: tracked_nocs,
             gt_mesh_points,
             seconds,
         });
-        prev = cur;
     }
     Ok(TrackRun {
         model,

@@ -7,6 +7,7 @@
 //!
 //! Positions are `[f32; 3]` in metres; faces are `[u32; 3]` vertex indices.
 
+pub mod depth;
 pub mod gt_plane;
 pub mod io;
 pub mod knn;

@@ -338,6 +338,12 @@ pub struct PlaneSearch {
 pub trait Trainable {
     /// The sizes and targets of a training pair.
     fn pair_sizes(&self) -> PairSizes;
-    /// The weighted total loss and its named terms.
+    /// The weighted total loss and its named terms (training mode: BatchNorm uses and updates batch statistics).
     fn loss(&self, batch: &PairBatch) -> Result<(Tensor, Vec<(&'static str, f32)>)>;
+    /// The same loss in inference mode (BatchNorm on its running statistics, nothing updated, no dropout), as
+    /// PyTorch Lightning validates (`model.eval()`): what the trainer's validation reports. The default is
+    /// [`Trainable::loss`] for models without mode-dependent layers.
+    fn validation_loss(&self, batch: &PairBatch) -> Result<f32> {
+        Ok(self.loss(batch)?.0.to_scalar::<f32>()?)
+    }
 }

@@ -139,6 +139,22 @@ fn trains_and_reports() {
     // 0.50–0.56 over three draws (30 steps gave up to 0.77 and once failed CI).
     eprintln!("loss {early} -> {late} ({:.2})", late / early);
     assert!(late < early * 0.75, "{early} -> {late}");
+    // Validation (single pairs) ran in inference mode: every BatchNorm running statistic is still finite. (In
+    // training mode the mesh head's BatchNorm, over one row per pair, stored the 0/0 variance of one row — the
+    // NaN that the bundled fusion checkpoints carry, docs/bad-input.md.)
+    assert!(report.val_history.len() >= 6);
+    for (name, var) in vm.data().lock().unwrap().iter() {
+        let v = var
+            .as_tensor()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        assert!(
+            v.iter().all(|x| x.is_finite()),
+            "{name} is not finite after training"
+        );
+    }
     // A wall-clock budget stops early.
     let r = train(
         &model,

@@ -491,14 +491,19 @@ impl GarmentTracking {
 
     /// The training loss, stage 3 teacher-forced with GT point and mesh NOCS.
     pub fn forward_train(&self, x: &Batch) -> Result<Losses> {
+        self.forward_train_t(x, true)
+    }
+
+    /// [`GarmentTracking::forward_train`] in training (`train`) or inference mode (validation).
+    pub fn forward_train_t(&self, x: &Batch, train: bool) -> Result<Losses> {
         let _span = tracing::info_span!("garmenttracking.loss").entered();
         check_batch(x, &self.cfg.fusion, true)?;
         let (x, _) = self.localise(x);
         let x = &x;
-        let out = self.forward(x, true)?;
+        let out = self.forward(x, train)?;
         let b = x.batch_size;
         let [ce, rce, mesh] = self.fusion.losses(&out, x)?;
-        let warped = self.warp(&out.features, &x.gt_nocs2, &x.pos2, &x.gt_mesh_nocs, true)?;
+        let warped = self.warp(&out.features, &x.gt_nocs2, &x.pos2, &x.gt_mesh_nocs, train)?;
         let warp = candle_nn::loss::mse(&warped, &rows(&x.gt_mesh_points, b, &self.device)?)?;
         let [w0, w1, w2, w3] = self.cfg.training.loss_weights;
         let total = ((((&ce * w0)? + (&rce * w1)?)? + (&mesh * w2)?)? + (&warp * w3)?)?;
@@ -566,5 +571,12 @@ impl Trainable for GarmentTracking {
                 ("warp", l.warp_mse),
             ],
         ))
+    }
+
+    fn validation_loss(&self, batch: &PairBatch) -> Result<f32> {
+        Ok(self
+            .forward_train_t(batch, false)?
+            .total
+            .to_scalar::<f32>()?)
     }
 }

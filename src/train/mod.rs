@@ -207,7 +207,9 @@ pub fn train(
                 // The released augmentation whatever the run's, so validation losses compare across runs.
                 Augment::RELEASED,
             )?;
-            sum += model.loss(&b)?.0.to_scalar::<f32>()?;
+            // Inference mode, as Lightning validates: single pairs through training-mode BatchNorm would overwrite
+            // its running statistics with the variance of one row (NaN; docs/bad-input.md).
+            sum += model.validation_loss(&b)?;
         }
         Ok(sum / n as f32)
     };

@@ -447,6 +447,11 @@ impl GaptDar {
     /// The training loss: fusion terms, voting terms of both streams against the GT planes, and — projected
     /// with the GT planes and teacher-forced with GT point and mesh NOCS — `L_GD`, `L_c`, `L_g`.
     pub fn forward_train(&self, x: &Batch) -> Result<Losses> {
+        self.forward_train_t(x, true)
+    }
+
+    /// [`GaptDar::forward_train`] in training (`train`) or inference mode (validation).
+    pub fn forward_train_t(&self, x: &Batch, train: bool) -> Result<Losses> {
         let _span = tracing::info_span!("gaptdar.loss").entered();
         check_batch(x, &self.cfg.fusion, true)?;
         let b = x.batch_size;
@@ -458,13 +463,13 @@ impl GaptDar {
                 x.gt_planes.len()
             )));
         }
-        let out = self.fusion.forward(x, true)?;
+        let out = self.fusion.forward(x, train)?;
         let [ce, rce, mesh_mse] = self.fusion.losses(&out, x)?;
         let dev = &self.device;
         let pos2 = rows(&x.pos2, b, dev)?;
         let gt_q = rows(&x.gt_mesh_nocs, b, dev)?;
         let (aligned, fits) = self.prealign(&x.gt_mesh_nocs, &x.pos2, b)?;
-        let votes = self.votes(&out.features, &pos2, &aligned, &gt_q, true)?;
+        let votes = self.votes(&out.features, &pos2, &aligned, &gt_q, train)?;
         // GT planes: observed from the task-space mesh; mesh stream = the rest plane moved by the pre-alignment.
         let mut obs_planes = Vec::with_capacity(b);
         let mut mesh_planes = Vec::with_capacity(b);
@@ -498,7 +503,7 @@ impl GaptDar {
             &aligned,
             &gt_q,
             planes,
-            true,
+            train,
         )?;
         let w = &self.cfg.training.loss_weights;
         let s = |t: &Tensor| t.to_scalar::<f32>();
@@ -632,5 +637,12 @@ impl Trainable for GaptDar {
     fn loss(&self, batch: &PairBatch) -> Result<(Tensor, Vec<(&'static str, f32)>)> {
         let l = self.forward_train(batch)?;
         Ok((l.total, l.terms))
+    }
+
+    fn validation_loss(&self, batch: &PairBatch) -> Result<f32> {
+        Ok(self
+            .forward_train_t(batch, false)?
+            .total
+            .to_scalar::<f32>()?)
     }
 }

@@ -246,6 +246,11 @@ impl GarmentNets {
 
     /// The training loss of the current [`Stage`] on frame k+1 of each pair (GarmentNets sees one frame).
     pub fn forward_train(&self, x: &PairBatch) -> Result<Losses> {
+        self.forward_train_t(x, true)
+    }
+
+    /// [`GarmentNets::forward_train`] in training (`train`) or inference mode (validation).
+    pub fn forward_train_t(&self, x: &PairBatch, train: bool) -> Result<Losses> {
         let _span = tracing::info_span!("garmentnets.loss").entered();
         let b = x.batch_size;
         if b == 0 {
@@ -255,7 +260,7 @@ impl GarmentNets {
         let [w_ce, w_wnf, w_warp] = self.cfg.training.loss_weights;
         match self.stage {
             Stage::Canonical => {
-                let c = self.canonical(&x.pos2, &x.rgb2, b, true)?;
+                let c = self.canonical(&x.pos2, &x.rgb2, b, train)?;
                 let ce = bin_cross_entropy(&c.logits, &x.gt_nocs2)?;
                 Ok(Losses {
                     nocs_ce: ce.to_scalar::<f32>()?,
@@ -282,12 +287,12 @@ impl GarmentNets {
                 // Stage 1 frozen: eval mode, and its outputs detached.
                 let c = self.canonical(&x.pos2, &x.rgb2, b, false)?;
                 let nocs = to_rows(&decode_bins(&c.logits)?)?;
-                let volume = self.feature_volume(&c, &nocs, &bin_confidence(&c.logits)?, true)?;
+                let volume = self.feature_volume(&c, &nocs, &bin_confidence(&c.logits)?, train)?;
                 let frames = &c.frames;
-                let wnf = self.winding_number(&volume, &x.volume_queries, true)?;
+                let wnf = self.winding_number(&volume, &x.volume_queries, train)?;
                 let wnf_gt = Tensor::from_vec(x.volume_wnf.clone(), (b, q), &self.device)?;
                 let wnf_mse = candle_nn::loss::mse(&wnf, &wnf_gt)?;
-                let warped = self.warp(&volume, &x.gt_mesh_nocs, frames, true)?;
+                let warped = self.warp(&volume, &x.gt_mesh_nocs, frames, train)?;
                 let warp_mse =
                     candle_nn::loss::mse(&warped, &rows(&x.gt_mesh_points, b, &self.device)?)?;
                 let total = ((&wnf_mse * w_wnf)? + (&warp_mse * w_warp)?)?;
@@ -444,5 +449,12 @@ impl Trainable for GarmentNets {
             Stage::Volume => vec![("wnf", l.wnf_mse), ("warp", l.warp_mse)],
         };
         Ok((l.total, terms))
+    }
+
+    fn validation_loss(&self, batch: &PairBatch) -> Result<f32> {
+        Ok(self
+            .forward_train_t(batch, false)?
+            .total
+            .to_scalar::<f32>()?)
     }
 }

@@ -43,6 +43,45 @@ pub fn check_points(points: &[[f32; 3]], what: &str) -> Result<()> {
     Ok(())
 }
 
+/// The fuzzing harness of the observation boundary (`fuzz/fuzz_targets/observation.rs`, replayed by
+/// `tests/fuzz_regressions.rs`): the input's bytes as little-endian f32 triples, split into the six point sets of
+/// an [`Observation`] by its first six bytes, then validated. Any input must give `Ok` or an `Err`, never a panic.
+/// Returns the observation's parts when valid, so the fuzz target can also step a tracker on them.
+#[allow(clippy::type_complexity)]
+pub fn fuzz_observation(data: &[u8]) -> Result<[Vec<[f32; 3]>; 6]> {
+    if data.len() < 6 {
+        return Err(Error::invalid("too short"));
+    }
+    let (head, body) = data.split_at(6);
+    let rows: Vec<[f32; 3]> = body
+        .chunks_exact(12)
+        .map(|c| {
+            let f = |k: usize| f32::from_le_bytes([c[k], c[k + 1], c[k + 2], c[k + 3]]);
+            [f(0), f(4), f(8)]
+        })
+        .collect();
+    let mut parts: [Vec<[f32; 3]>; 6] = Default::default();
+    let mut at = 0usize;
+    for (i, part) in parts.iter_mut().enumerate() {
+        let n = (head[i] as usize).min(rows.len() - at.min(rows.len()));
+        *part = rows[at..at + n].to_vec();
+        at += n;
+    }
+    let [points, rgb, prev_points, prev_rgb, prev_nocs, mesh_nocs] = &parts;
+    Observation {
+        step: 0,
+        points,
+        rgb,
+        prev_points,
+        prev_rgb,
+        prev_nocs,
+        mesh_nocs,
+        refine_mesh: false,
+    }
+    .validate()?;
+    Ok(parts)
+}
+
 impl Observation<'_> {
     /// Fails with a typed error on empty, mismatched or non-finite input.
     pub fn validate(&self) -> Result<()> {

@@ -43,6 +43,31 @@ pub fn load_mesh(path: &Path) -> Result<TriMesh> {
     Ok(mesh)
 }
 
+/// The fuzzing harness of mesh import (`fuzz/fuzz_targets/mesh_import.rs`, replayed by
+/// `tests/fuzz_regressions.rs`): the first byte picks OBJ (even) or PLY (odd), the rest is the file; a parsed mesh
+/// then goes through [`crate::geom::repair::repair`]. Any input must give `Ok` or an `Err`, never a panic.
+pub fn fuzz_import(data: &[u8]) -> Result<()> {
+    let Some((&kind, body)) = data.split_first() else {
+        return Err(Error::invalid("empty input"));
+    };
+    let path = Path::new(if kind % 2 == 0 {
+        "fuzz.obj"
+    } else {
+        "fuzz.ply"
+    });
+    let mut reader = std::io::Cursor::new(body);
+    let mesh = if kind % 2 == 0 {
+        load_obj(&mut reader, path)?
+    } else {
+        load_ply(&mut reader, path)?
+    };
+    // Bound the work of one input (the fuzzer's time limit is per input).
+    if mesh.verts.len() > 100_000 || mesh.faces.len() > 200_000 {
+        return Err(Error::invalid("mesh too large for one fuzz input"));
+    }
+    crate::geom::repair::repair(&mesh, &crate::geom::repair::RepairOptions::default()).map(|_| ())
+}
+
 fn load_obj(reader: &mut impl BufRead, path: &Path) -> Result<TriMesh> {
     let opts = tobj::LoadOptions {
         triangulate: true,
@@ -247,6 +272,11 @@ fn load_ply(reader: &mut impl BufRead, path: &Path) -> Result<TriMesh> {
     };
     let mut mesh = TriMesh::default();
     for el in &elements {
+        // An element without properties reads nothing, whatever its count says (a lying count of 10¹⁸ would
+        // otherwise loop for ever: found by the mesh_import fuzzer, fuzz/regressions/mesh_import/).
+        if el.props.is_empty() {
+            continue;
+        }
         for _ in 0..el.count {
             let mut xyz = [f64::NAN; 3];
             for p in &el.props {

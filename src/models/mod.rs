@@ -160,3 +160,35 @@ pub fn load_tracker_with(
         }
     })
 }
+
+/// The fuzzing harness of checkpoint loading (`fuzz/fuzz_targets/checkpoint.rs`, replayed by
+/// `tests/fuzz_regressions.rs`): the input up to the first `0xff` byte is a `config.json`, parsed as each of the
+/// three models' configs (legacy and split layouts, [`crate::hub::parse_config`]); the rest is a safetensors file whose
+/// header is parsed. Any input must give `Ok` or an `Err`, never a panic or an unbounded allocation.
+pub fn fuzz_checkpoint(data: &[u8]) -> Result<()> {
+    let cut = data.iter().position(|&b| b == 0xff).unwrap_or(data.len());
+    let (json, rest) = data.split_at(cut);
+    let path = std::path::Path::new("fuzz/config.json");
+    if let Ok(value) = serde_json::from_slice::<serde_json::Value>(json) {
+        let _ = crate::hub::parse_config::<garmenttracking::Config>(
+            value.clone(),
+            None,
+            &serde_json::Value::Null,
+            path,
+        );
+        let _ = crate::hub::parse_config::<gaptdar::Config>(
+            value.clone(),
+            Some(value.clone()),
+            &serde_json::Value::Null,
+            path,
+        );
+        let _ = crate::hub::parse_config::<garmentnets::Config>(value.clone(), None, &value, path);
+    }
+    if let Some(st) = rest.get(1..) {
+        safetensors::SafeTensors::deserialize(st).map_err(|e| Error::CorruptWeights {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        })?;
+    }
+    Ok(())
+}

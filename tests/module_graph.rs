@@ -1,6 +1,7 @@
 //! The crate's layering (docs/architecture.md): lists every `crate::` reference of each top-level module of
-//! `src/`, fails on a cycle between modules, and checks that the contracts module depends on nothing but the error
-//! type. Parsing is textual (comments and string literals stripped), which is what a reader sees too.
+//! `src/` — in code and in doc comments (an intra-doc link is a dependency of the docs) — fails on a cycle
+//! between modules, and checks that the contracts module depends on nothing but the error type. Parsing is
+//! textual (plain comments and string literals stripped), which is what a reader sees too.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
@@ -16,13 +17,22 @@ fn module_of(rel: &Path) -> String {
     first.trim_end_matches(".rs").to_string()
 }
 
-/// The source without comments and string/char literals (so doc examples and messages do not count).
+/// The source without plain comments and string/char literals (so messages do not count); doc comments (`///`,
+/// `//!`) are kept, since their intra-doc links name modules too.
 fn code_only(src: &str) -> String {
     let b = src.as_bytes();
     let mut out = String::with_capacity(src.len());
     let mut i = 0;
     while i < b.len() {
-        if b[i] == b'/' && b.get(i + 1) == Some(&b'/') {
+        let doc =
+            b.get(i + 2).is_some_and(|&c| c == b'/' || c == b'!') && b.get(i + 3) != Some(&b'/');
+        if b[i] == b'/' && b.get(i + 1) == Some(&b'/') && doc {
+            // Keep the doc comment's text, up to the end of the line.
+            while i < b.len() && b[i] != b'\n' {
+                out.push(b[i] as char);
+                i += 1;
+            }
+        } else if b[i] == b'/' && b.get(i + 1) == Some(&b'/') {
             while i < b.len() && b[i] != b'\n' {
                 i += 1;
             }
@@ -194,11 +204,11 @@ fn contracts_import_only_the_error_type() {
 #[test]
 fn the_parser_sees_groups_and_the_cycle_check_finds_cycles() {
     let refs = crate_refs(&code_only(
-        "use crate::{data::{Frame, Video}, geom::knn, Error};\n// crate::viz\nlet s = \"crate::hub\"; crate::nn::ops::x();",
+        "use crate::{data::{Frame, Video}, geom::knn, Error};\n// crate::viz\nlet s = \"crate::hub\"; crate::nn::ops::x();\n/// See [`crate::metrics`].\n",
     ));
     assert_eq!(
         refs.into_iter().collect::<Vec<_>>(),
-        ["Error", "data", "geom", "nn"]
+        ["Error", "data", "geom", "metrics", "nn"]
     );
     let mut g: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
     g.entry("a".into()).or_default().insert("b".into());

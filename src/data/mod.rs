@@ -1,7 +1,7 @@
 //! Data: the VR-Folding on-disk format, the frame/video types, sampling, splits and noise.
 //!
 //! Data flows one way: a [`vrfolding::Dataset`] (real or generated) yields [`Frame`]s, [`sample`] turns them into
-//! model inputs, models predict, and [`crate::metrics`] scores the predictions.
+//! model inputs, models predict, and the metrics module scores the predictions.
 
 pub mod category;
 pub mod sample;

@@ -116,7 +116,7 @@ pub struct GBuffer {
 pub const NEAR: f32 = 0.05;
 
 /// Splats `points` as 2×2-pixel dots with a z-buffer into the camera-sized cell of `img` whose top-left corner
-/// is `(ox, oy)`; used by the generator's previews and by [`crate::viz`].
+/// is `(ox, oy)`; used by the generator's previews and by the crate's picture module (`viz`).
 pub fn splat_points(
     img: &mut image::RgbImage,
     (ox, oy): (u32, u32),

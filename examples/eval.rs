@@ -22,7 +22,7 @@ use gaptdar::data::{Category, Dataset, Split, Task};
 use gaptdar::metrics::Report;
 use gaptdar::models::gaptdar::{Deformation, GaptDar, Projection};
 use gaptdar::models::load_tracker_with;
-use gaptdar::track::{track_video, GtCorrespondence, TrackOptions};
+use gaptdar::track::{track_video, TrackOptions};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{json, Value};
 use std::path::PathBuf;
@@ -236,26 +236,6 @@ fn try_main() -> Result<()> {
     Ok(())
 }
 
-/// The tracking options of one setting, at the tracker's sizes (the baseline tracks at the tiny presets').
-fn options(args: &Args, tracker: &dyn PoseTracker, noise: u32, keep: f64) -> TrackOptions {
-    let opts = TrackOptions {
-        noise_level: noise,
-        frame_keep: keep,
-        max_refine_mesh_step: usize::from(noise > 0),
-        gt: if args.exact_gt {
-            GtCorrespondence::Exact
-        } else {
-            GtCorrespondence::NearestNocs
-        },
-        seed: args.seed,
-        ..TrackOptions::default()
-    };
-    match tracker.sizes() {
-        Some(s) => opts.with_sizes(s),
-        None => common::baseline_sizes(opts),
-    }
-}
-
 /// One row of results.json: `variant` on the test videos of `root` at one noise level and frame-keep ratio.
 fn evaluate(
     args: &Args,
@@ -266,7 +246,13 @@ fn evaluate(
 ) -> Result<Value> {
     let name = &variant.name;
     let videos = videos_of(args, root)?;
-    let opts = options(args, variant.tracker.as_ref(), noise, keep);
+    let opts = common::track_options(
+        variant.tracker.as_ref(),
+        noise,
+        keep,
+        args.exact_gt,
+        args.seed,
+    );
     let bar = ProgressBar::new(videos.len() as u64);
     bar.set_style(ProgressStyle::with_template(
         "{prefix} [{bar:25}] {pos}/{len} videos {elapsed_precise}",

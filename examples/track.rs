@@ -17,7 +17,7 @@ use common::{CategoryArg, ModelArg, TaskArg};
 use gaptdar::contracts::PoseTracker;
 use gaptdar::data::{Category, Dataset, Task};
 use gaptdar::models::{load_tracker_with, ModelKind};
-use gaptdar::track::{track_video, GtCorrespondence, TrackOptions, TrackRun};
+use gaptdar::track::{track_video, TrackRun};
 use gaptdar::viz;
 use std::path::{Path, PathBuf};
 
@@ -102,7 +102,14 @@ fn try_main() -> Result<()> {
     })?;
     eprintln!("model: {} ({name})", model.name());
     // Every option is checked before any data is generated.
-    let opts = options(&args, model.as_ref())?;
+    let opts = common::track_options(
+        model.as_ref(),
+        args.noise,
+        args.frame_keep,
+        args.exact_gt,
+        args.seed,
+    );
+    opts.validate()?;
     anyhow::ensure!(
         args.frames >= 2,
         "--frames {} : a video needs at least 2 frames",
@@ -147,29 +154,6 @@ fn try_main() -> Result<()> {
         t0.elapsed().as_secs_f64()
     );
     Ok(())
-}
-
-/// The tracking options from the arguments, at the model's sizes (the baseline's where it has none), checked.
-fn options(args: &Args, model: &dyn PoseTracker) -> Result<TrackOptions> {
-    let opts = TrackOptions {
-        noise_level: args.noise,
-        frame_keep: args.frame_keep,
-        max_refine_mesh_step: usize::from(args.noise > 0),
-        gt: if args.exact_gt {
-            GtCorrespondence::Exact
-        } else {
-            GtCorrespondence::NearestNocs
-        },
-        seed: args.seed,
-        ..TrackOptions::default()
-    };
-    // The model's own sizes; the baseline tracks at the tiny presets' sizes.
-    let opts = match model.sizes() {
-        Some(s) => opts.with_sizes(s),
-        None => common::baseline_sizes(opts),
-    };
-    opts.validate()?;
-    Ok(opts)
 }
 
 /// The video's root: `--data`, or one video generated now into `<out>/data` (a seed the training data never used).

@@ -377,12 +377,16 @@ pub struct PlaneSearch {
 pub trait Trainable {
     /// The sizes and targets of a training pair.
     fn pair_sizes(&self) -> PairSizes;
-    /// The weighted total loss and its named terms (training mode: BatchNorm uses and updates batch statistics).
-    fn loss(&self, batch: &PairBatch) -> Result<(Tensor, Vec<(&'static str, f32)>)>;
-    /// The same loss in inference mode (BatchNorm on its running statistics, nothing updated, no dropout), as
-    /// PyTorch Lightning validates (`model.eval()`): what the trainer's validation reports. The default is
-    /// [`Trainable::loss`] for models without mode-dependent layers.
+    /// The weighted total loss and its named terms, in training mode (`train`: BatchNorm uses and updates batch
+    /// statistics, dropout on) or inference mode (running statistics, nothing updated).
+    fn loss_t(&self, batch: &PairBatch, train: bool) -> Result<(Tensor, Vec<(&'static str, f32)>)>;
+    /// The training loss ([`Trainable::loss_t`] in training mode).
+    fn loss(&self, batch: &PairBatch) -> Result<(Tensor, Vec<(&'static str, f32)>)> {
+        self.loss_t(batch, true)
+    }
+    /// The loss in inference mode, as PyTorch Lightning validates (`model.eval()`): what the trainer's validation
+    /// reports.
     fn validation_loss(&self, batch: &PairBatch) -> Result<f32> {
-        Ok(self.loss(batch)?.0.to_scalar::<f32>()?)
+        Ok(self.loss_t(batch, false)?.0.to_scalar::<f32>()?)
     }
 }

@@ -144,14 +144,38 @@ pub fn tracing(on: bool) -> Tracing {
     Tracing(Some(guard))
 }
 
-/// The per-frame sizes the non-learned baseline tracks at (the tiny presets': 1000 points, 2000 queries, 5 mm
-/// voxels), where a tracker has none of its own.
-pub fn baseline_sizes(opts: gaptdar::track::TrackOptions) -> gaptdar::track::TrackOptions {
-    gaptdar::track::TrackOptions {
-        num_points: 1000,
-        num_mesh_queries: 2000,
-        voxel_size: 0.005,
-        ..opts
+/// The tracking options of a run — first-frame noise level, frame-keep ratio, GT protocol (`exact_gt`), seed —
+/// at the tracker's own per-frame sizes, or the tiny presets' (1000 points, 2000 queries, 5 mm voxels) for the
+/// non-learned baseline, which has none. Refined mesh NOCS are carried on the first step when the first frame is
+/// noisy (GarmentTracking's protocol). Shared by `track` and `eval`; checked by the caller.
+pub fn track_options(
+    tracker: &dyn gaptdar::contracts::PoseTracker,
+    noise: u32,
+    frame_keep: f64,
+    exact_gt: bool,
+    seed: u64,
+) -> gaptdar::track::TrackOptions {
+    use gaptdar::track::{GtCorrespondence, TrackOptions};
+    let opts = TrackOptions {
+        noise_level: noise,
+        frame_keep,
+        max_refine_mesh_step: usize::from(noise > 0),
+        gt: if exact_gt {
+            GtCorrespondence::Exact
+        } else {
+            GtCorrespondence::NearestNocs
+        },
+        seed,
+        ..TrackOptions::default()
+    };
+    match tracker.sizes() {
+        Some(s) => opts.with_sizes(s),
+        None => TrackOptions {
+            num_points: 1000,
+            num_mesh_queries: 2000,
+            voxel_size: 0.005,
+            ..opts
+        },
     }
 }
 

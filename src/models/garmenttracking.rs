@@ -560,8 +560,8 @@ impl Trainable for GarmentTracking {
         self.cfg.fusion.pair_sizes()
     }
 
-    fn loss(&self, batch: &PairBatch) -> Result<(Tensor, Vec<(&'static str, f32)>)> {
-        let l = self.forward_train(batch)?;
+    fn loss_t(&self, batch: &PairBatch, train: bool) -> Result<(Tensor, Vec<(&'static str, f32)>)> {
+        let l = self.forward_train_t(batch, train)?;
         Ok((
             l.total,
             vec![
@@ -571,12 +571,5 @@ impl Trainable for GarmentTracking {
                 ("warp", l.warp_mse),
             ],
         ))
-    }
-
-    fn validation_loss(&self, batch: &PairBatch) -> Result<f32> {
-        Ok(self
-            .forward_train_t(batch, false)?
-            .total
-            .to_scalar::<f32>()?)
     }
 }

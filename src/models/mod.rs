@@ -74,6 +74,34 @@ impl std::str::FromStr for ModelKind {
     }
 }
 
+/// The most NOCS bins per axis a config may ask for (the papers use 64).
+pub const MAX_NOCS_BINS: usize = 1024;
+
+/// Bounds every per-frame size a config sets before anything is allocated (a mistyped `1e12` is an error, not an
+/// out-of-memory abort); shared by the three models' config checks.
+pub fn check_sizes(
+    model: &str,
+    points: usize,
+    queries: usize,
+    bins: usize,
+    voxel: f32,
+) -> Result<()> {
+    let max = crate::contracts::MAX_PER_FRAME;
+    let bad = |m: String| Err(Error::Config(format!("{model} config: {m}")));
+    if points > max || queries > max {
+        return bad(format!(
+            "{points} points and {queries} mesh queries per frame: at most {max} each"
+        ));
+    }
+    if bins > MAX_NOCS_BINS {
+        return bad(format!("nocs_bins {bins}: at most {MAX_NOCS_BINS}"));
+    }
+    if !(voxel > 0.0 && voxel <= 1.0) {
+        return bad(format!("voxel_size {voxel} m must be in (0, 1]"));
+    }
+    Ok(())
+}
+
 /// The name of the non-learned baseline.
 pub const NN_PROPAGATION: &str = "nn-propagation";
 

@@ -130,34 +130,6 @@ impl NocsDecoding {
     }
 }
 
-/// The most NOCS bins per axis a config may ask for (the papers use 64).
-pub const MAX_NOCS_BINS: usize = 1024;
-
-/// Bounds every per-frame size a config sets before anything is allocated (a mistyped `1e12` is an error, not an
-/// out-of-memory abort); shared by the three models' config checks.
-pub fn check_sizes(
-    model: &str,
-    points: usize,
-    queries: usize,
-    bins: usize,
-    voxel: f32,
-) -> Result<()> {
-    let max = crate::contracts::MAX_PER_FRAME;
-    let bad = |m: String| Err(Error::Config(format!("{model} config: {m}")));
-    if points > max || queries > max {
-        return bad(format!(
-            "{points} points and {queries} mesh queries per frame: at most {max} each"
-        ));
-    }
-    if bins > MAX_NOCS_BINS {
-        return bad(format!("nocs_bins {bins}: at most {MAX_NOCS_BINS}"));
-    }
-    if !(voxel > 0.0 && voxel <= 1.0) {
-        return bad(format!("voxel_size {voxel} m must be in (0, 1]"));
-    }
-    Ok(())
-}
-
 /// The architecture of the fusion stage (stage 1 NOCS predictor and stage 2 refiner), shared with GaPT-DAR, whose
 /// §4.1 is this stage: everything that determines its weights and what it computes from them. Flattened into each
 /// model's `config.json`; how tracking decodes its logits is [`NocsDecoding`], an inference option.
@@ -331,7 +303,7 @@ impl FusionConfig {
         if self.nocs_bins < 2 || self.num_points == 0 || self.num_mesh_queries == 0 {
             return bad("bins, points and queries must be positive".into());
         }
-        check_sizes(
+        super::check_sizes(
             model,
             self.num_points,
             self.num_mesh_queries,

@@ -634,15 +634,8 @@ impl Trainable for GaptDar {
         }
     }
 
-    fn loss(&self, batch: &PairBatch) -> Result<(Tensor, Vec<(&'static str, f32)>)> {
-        let l = self.forward_train(batch)?;
+    fn loss_t(&self, batch: &PairBatch, train: bool) -> Result<(Tensor, Vec<(&'static str, f32)>)> {
+        let l = self.forward_train_t(batch, train)?;
         Ok((l.total, l.terms))
-    }
-
-    fn validation_loss(&self, batch: &PairBatch) -> Result<f32> {
-        Ok(self
-            .forward_train_t(batch, false)?
-            .total
-            .to_scalar::<f32>()?)
     }
 }

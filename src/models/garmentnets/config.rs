@@ -250,7 +250,7 @@ impl Config {
         if self.nocs_bins < 2 || self.num_points == 0 || self.num_mesh_queries == 0 {
             return bad("bins, points and queries must be positive".into());
         }
-        crate::models::fusion::check_sizes(
+        crate::models::check_sizes(
             MODEL_NAME,
             self.num_points,
             self.num_mesh_queries,

@@ -442,19 +442,12 @@ impl Trainable for GarmentNets {
         s
     }
 
-    fn loss(&self, batch: &PairBatch) -> Result<(Tensor, Vec<(&'static str, f32)>)> {
-        let l = self.forward_train(batch)?;
+    fn loss_t(&self, batch: &PairBatch, train: bool) -> Result<(Tensor, Vec<(&'static str, f32)>)> {
+        let l = self.forward_train_t(batch, train)?;
         let terms = match self.stage {
             Stage::Canonical => vec![("ce", l.nocs_ce)],
             Stage::Volume => vec![("wnf", l.wnf_mse), ("warp", l.warp_mse)],
         };
         Ok((l.total, terms))
-    }
-
-    fn validation_loss(&self, batch: &PairBatch) -> Result<f32> {
-        Ok(self
-            .forward_train_t(batch, false)?
-            .total
-            .to_scalar::<f32>()?)
     }
 }

@@ -466,21 +466,39 @@ fn tables(rows: &[Value]) -> String {
             cell(l, "D_nocs", false),
         );
     }
-    let surf: Vec<&Value> = rows
-        .iter()
-        .filter(base)
-        .filter(|r| r.get("surface_chamf_cm").is_some())
-        .collect();
-    if !surf.is_empty() {
-        md += "\nReconstructed surface (GarmentNets: marching cubes of the decoded winding number, warped to task space): Chamfer distance (cm) to the GT mesh, 10 000 samples each.\n\n";
-        md += "| category | model | task | surface Chamfer |\n| --- | --- | --- | --- |\n";
-        for r in surf {
+    // One small table per model-specific column, at noise 0 / keep 1: (key, title, column, unit, decimals).
+    for (key, title, column, unit, decimals) in [
+        (
+            "surface_chamf_cm",
+            "Reconstructed surface (GarmentNets: marching cubes of the decoded winding number, warped to task space): Chamfer distance (cm) to the GT mesh, 10 000 samples each.",
+            "surface Chamfer",
+            "",
+            2,
+        ),
+        (
+            "plane_angle_deg",
+            "Projection plane (GaPT-DAR): mean angle (°) between the observed stream's plane and the frame's GT plane (the least-lost-area plane, 256 candidates on a 64² raster).",
+            "plane angle",
+            "°",
+            1,
+        ),
+    ] {
+        let with: Vec<&Value> = rows
+            .iter()
+            .filter(base)
+            .filter(|r| r.get(key).is_some())
+            .collect();
+        if with.is_empty() {
+            continue;
+        }
+        md += &format!("\n{title}\n\n| category | model | task | {column} |\n| --- | --- | --- | --- |\n");
+        for r in with {
             md += &format!(
-                "| {} | {} | {} | {:.2} |\n",
+                "| {} | {} | {} | {:.decimals$}{unit} |\n",
                 r["category"].as_str().unwrap_or(""),
                 label(r),
                 r["task"].as_str().unwrap_or(""),
-                num(r, "surface_chamf_cm")
+                num(r, key)
             );
         }
     }

@@ -192,8 +192,16 @@ fn report(
         "frame", "D_nocs cm", "D_chamf cm", "D_corr cm"
     );
     for r in &report.records {
+        // GaPT-DAR: the projection plane's angle to the frame's GT plane
+        let plane = r
+            .plane_angle_deg
+            .map(|a| {
+                let out = r.queries_outside.unwrap_or(0);
+                format!("  plane {a:>5.1}° off GT, {out} queries outside the depth grid")
+            })
+            .unwrap_or_default();
         println!(
-            "{:<28} {:>9.2} {:>11.2} {:>10.2}",
+            "{:<28} {:>9.2} {:>11.2} {:>10.2}{plane}",
             r.key,
             100.0 * r.d_nocs,
             100.0 * r.d_chamf,
@@ -219,6 +227,9 @@ fn report(
     );
     if let Some(c) = s.surface_chamf_cm {
         println!("reconstructed surface (marching cubes, warped): Chamfer distance to the GT mesh {c:.2} cm");
+    }
+    if let Some(a) = s.plane_angle_deg {
+        println!("projection plane: {a:.1}° from the GT plane on average");
     }
     let mut metrics = serde_json::json!({
         "model": model.name(),
@@ -250,7 +261,10 @@ fn draw(run: &TrackRun, out: &Path) -> Result<()> {
     for (i, f) in run.frames.iter().enumerate() {
         let mut img = viz::frame_panels(f, &cam);
         if let Some(view) = &f.prediction.plane_view {
-            img = viz::beside(&img, &viz::plane_panel(view, &f.mesh_nocs));
+            img = viz::beside(
+                &img,
+                &viz::plane_panel(view, &f.mesh_nocs, f.gt_plane_normal),
+            );
         }
         if let Some(surface) = &f.prediction.surface {
             img = viz::beside(&img, &viz::surface_panel(surface, &cam));

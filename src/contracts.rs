@@ -204,6 +204,12 @@ pub struct PlaneView {
     pub mesh_before: Vec<[f32; 2]>,
     /// The mesh queries after the TPS.
     pub mesh_after: Vec<[f32; 2]>,
+    /// The observed plane's unit normal (task space, the upper hemisphere): scored against the GT plane by the
+    /// tracking loop (`FrameRecord::plane_angle_deg`).
+    pub normal: [f32; 3],
+    /// Mesh queries the TPS put outside [−1, 1]², the depth grid: they add nothing to its splats and read the
+    /// depth at the nearest border cell.
+    pub queries_outside: usize,
 }
 
 /// A garment pose tracker: every model of the zoo implements this, and the tracking loop, `eval` and the

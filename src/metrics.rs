@@ -109,6 +109,13 @@ pub struct FrameRecord {
     /// Chamfer distance of a model's reconstructed surface to the GT mesh (GarmentNets), where it has one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub surface_chamf: Option<f64>,
+    /// Angle (degrees, sign-free: a plane has no sign) between a model's projection plane and the frame's GT plane
+    /// (GaPT-DAR), where it has one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub plane_angle_deg: Option<f64>,
+    /// Mesh queries a model's 2D deformation put outside its depth grid (GaPT-DAR), where it has one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub queries_outside: Option<usize>,
 }
 
 impl FrameRecord {
@@ -127,6 +134,8 @@ impl FrameRecord {
             d_chamf: d_chamfer(pred_points, gt_points)?,
             d_corr: d_corr(pred_points, gt_points)?,
             surface_chamf: None,
+            plane_angle_deg: None,
+            queries_outside: None,
         })
     }
 }
@@ -149,6 +158,9 @@ pub struct Summary {
     /// Mean reconstructed-surface Chamfer distance (cm) over the frames that have one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub surface_chamf_cm: Option<f64>,
+    /// Mean projection-plane angle to the GT plane (degrees) over the frames that have one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub plane_angle_deg: Option<f64>,
 }
 
 impl Summary {
@@ -161,6 +173,9 @@ impl Summary {
         m.insert("D_corr_cm".into(), self.d_corr_cm.into());
         if let Some(c) = self.surface_chamf_cm {
             m.insert("surface_chamf_cm".into(), c.into());
+        }
+        if let Some(a) = self.plane_angle_deg {
+            m.insert("plane_angle_deg".into(), a.into());
         }
         for t in ACCURACY_THRESHOLDS_M {
             let cm = (t * 100.0).round();
@@ -217,6 +232,10 @@ impl Report {
                 .iter()
                 .any(|r| r.surface_chamf.is_some())
                 .then(|| 100.0 * nan_mean(records.iter().filter_map(|r| r.surface_chamf))),
+            plane_angle_deg: records
+                .iter()
+                .any(|r| r.plane_angle_deg.is_some())
+                .then(|| nan_mean(records.iter().filter_map(|r| r.plane_angle_deg))),
         };
         Report { summary, records }
     }
@@ -224,6 +243,20 @@ impl Report {
     /// The report as pretty JSON (NaN written as `null`, since JSON has no NaN).
     pub fn to_json(&self) -> Result<String> {
         Ok(serde_json::to_string_pretty(self)?)
+    }
+}
+
+/// The angle in degrees between two planes' normals, sign-free (`acos |n̂·m̂|`, in [0°, 90°]); NaN for a zero
+/// or non-finite normal.
+pub fn plane_angle_deg(n: [f32; 3], m: [f32; 3]) -> f64 {
+    let (n, m) = (n.map(f64::from), m.map(f64::from));
+    let dot = n[0] * m[0] + n[1] * m[1] + n[2] * m[2];
+    let len = |v: [f64; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+    let c = dot.abs() / (len(n) * len(m));
+    if c.is_finite() {
+        c.min(1.0).acos().to_degrees()
+    } else {
+        f64::NAN
     }
 }
 

@@ -29,8 +29,10 @@ use crate::contracts::{
 };
 use crate::data::sample::{keep_frames, sample_frame, NocsNoise, SampledFrame, SurfaceSamples};
 use crate::data::{Dataset, Frame, Video};
+use crate::geom::gt_plane::{gt_plane, GtPlaneOptions};
 use crate::geom::knn::NearestNeighbors;
-use crate::metrics::{surface_chamfer, FrameRecord, Report};
+use crate::geom::TriMesh;
+use crate::metrics::{plane_angle_deg, surface_chamfer, FrameRecord, Report};
 use crate::{Error, Result};
 use std::time::Instant;
 
@@ -143,6 +145,8 @@ pub struct TrackedFrame {
     pub gt_mesh_points: Vec<[f32; 3]>,
     /// Seconds the tracker's `step` took.
     pub seconds: f64,
+    /// The frame's GT projection plane normal, for trackers that project onto a plane (GaPT-DAR).
+    pub gt_plane_normal: Option<[f32; 3]>,
 }
 
 /// The result of tracking one video.
@@ -498,6 +502,15 @@ pub fn track_video(
         if let Some(s) = &pred.surface {
             record.surface_chamf = Some(surface_chamfer(&s.verts, &s.faces, &frame.mesh, fseed)?);
         }
+        let gt_plane_normal = pred
+            .plane_view
+            .as_ref()
+            .map(|_| frame_gt_plane(&frame))
+            .transpose()?;
+        if let (Some(view), Some(gt)) = (&pred.plane_view, gt_plane_normal) {
+            record.plane_angle_deg = Some(plane_angle_deg(view.normal, gt));
+            record.queries_outside = Some(view.queries_outside);
+        }
         records.push(record);
         out.push(TrackedFrame {
             input: cur,
@@ -505,6 +518,7 @@ pub fn track_video(
             mesh_nocs: tracked_nocs,
             gt_mesh_points,
             seconds,
+            gt_plane_normal,
         });
     }
     Ok(TrackRun {
@@ -515,4 +529,18 @@ pub fn track_video(
         frames: out,
         records,
     })
+}
+
+/// The frame's GT projection plane normal: [`gt_plane`] of its task-space mesh with the CPU preset's search (256
+/// candidates ≈ 9° apart on a 64² raster, ≈ 40 ms a frame; the planes GaPT-DAR `tiny()` trains on).
+fn frame_gt_plane(frame: &Frame) -> Result<[f32; 3]> {
+    let mesh = TriMesh {
+        verts: frame.mesh.verts.clone(),
+        faces: frame.mesh.faces.clone(),
+    };
+    let opts = GtPlaneOptions {
+        candidates: 256,
+        resolution: 64,
+    };
+    Ok(gt_plane(&mesh, &opts)?.plane.normal())
 }

@@ -73,8 +73,13 @@ pub fn frame_panels(frame: &TrackedFrame, cam: &Camera) -> RgbImage {
 }
 
 /// GaPT-DAR's plane view as one panel: observed points (grey), mesh queries before the TPS (light blue) and
-/// after it (coloured by their NOCS), over [−1.1, 1.1]² of the normalised observed plane.
-pub fn plane_panel(view: &crate::contracts::PlaneView, mesh_nocs: &[[f32; 3]]) -> RgbImage {
+/// after it (coloured by their NOCS), over [−1.1, 1.1]² of the normalised observed plane; in the top-left corner
+/// a side view (world x right, y up) of the plane's normal (black) and, where given, the GT plane's (green).
+pub fn plane_panel(
+    view: &crate::contracts::PlaneView,
+    mesh_nocs: &[[f32; 3]],
+    gt_normal: Option<[f32; 3]>,
+) -> RgbImage {
     let mut img = RgbImage::from_pixel(PANEL_W, PANEL_H, Rgb([255, 255, 255]));
     let side = PANEL_W.min(PANEL_H) as f32;
     let (cx, cy) = (PANEL_W as f32 / 2.0, PANEL_H as f32 / 2.0);
@@ -94,6 +99,30 @@ pub fn plane_panel(view: &crate::contracts::PlaneView, mesh_nocs: &[[f32; 3]]) -
     for (i, &p) in view.mesh_after.iter().enumerate() {
         dot(p, mesh_nocs.get(i).map_or([0, 0, 0], |&n| nocs_color(n)));
     }
+    // the normals' gauge: a grey circle of radius 24 px centred at (30, 30), a line from its centre per normal
+    let (gx, gy, r) = (30.0f32, 30.0f32, 24.0f32);
+    for k in 0..96 {
+        let a = k as f32 / 96.0 * std::f32::consts::TAU;
+        img.put_pixel(
+            (gx + r * a.cos()) as u32,
+            (gy + r * a.sin()) as u32,
+            Rgb([200, 200, 200]),
+        );
+    }
+    let mut ray = |n: [f32; 3], c: [u8; 3]| {
+        let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt().max(1e-6);
+        for k in 0..=(r as usize) {
+            let t = k as f32 / len;
+            let (x, y) = (gx + t * n[0], gy - t * n[1]);
+            for (dx, dy) in [(0.0, 0.0), (1.0, 0.0), (0.0, 1.0)] {
+                img.put_pixel((x + dx) as u32, (y + dy) as u32, Rgb(c));
+            }
+        }
+    };
+    if let Some(g) = gt_normal {
+        ray(g, [40, 170, 60]);
+    }
+    ray(view.normal, [0, 0, 0]);
     img
 }
 

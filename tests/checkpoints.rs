@@ -79,16 +79,17 @@ fn check_summary(
 
 #[test]
 fn garmenttracking_shirt_meets_its_thresholds() {
-    // Measured: D_nocs 23.22 cm, D_corr 6.64 cm, D_chamf 1.40 cm over 11 frames (run T1; nearest-neighbour
-    // propagation: 22.35 / 8.33 / 1.59, so the D_corr threshold also sits below the baseline).
-    check("garmenttracking-shirt", 29.02, 8.29, 1.75);
+    // Measured: D_nocs 22.95 cm, D_corr 7.49 cm, D_chamf 1.42 cm over 11 frames (run T5, 2026-12-16; nearest-
+    // neighbour propagation: 22.35 / 8.33 / 1.59). D_corr's threshold is kept below the baseline's (8.29 rather
+    // than +25 %), the others are +25 %.
+    check("garmenttracking-shirt", 28.68, 8.29, 1.78);
 }
 
 #[test]
 fn garmenttracking_shirt_is_the_tiny_preset() {
     // The bundled weights were trained with `Config::tiny()`: changing the preset means retraining (docs/models.md).
-    // Its config.json predates the architecture / inference / training split (flat keys, no training.json), so
-    // this also checks that older checkpoints load into the same config.
+    // Its config.json (run T5) has the split layout with training.json; the flat layout of older checkpoints is
+    // covered by garmentnets-shirt below and by tests/hub.rs.
     let bundled: gaptdar::models::garmenttracking::Config =
         gaptdar::hub::resolve("garmenttracking-shirt")
             .unwrap()
@@ -99,8 +100,15 @@ fn garmenttracking_shirt_is_the_tiny_preset() {
 
 #[test]
 fn gaptdar_shirt_meets_its_thresholds() {
-    // Measured: D_nocs 31.65 cm, D_corr 19.57 cm, D_chamf 5.09 cm over 11 frames.
-    check("gaptdar-shirt", 39.56, 24.46, 6.36);
+    // Measured: D_nocs 23.15 cm, D_corr 9.49 cm, D_chamf 2.74 cm over 11 frames, voted planes 12.2° from the
+    // GT planes on average (session 8 checkpoint; the one before: 31.65 / 19.57 / 5.09).
+    let s = track("gaptdar-shirt");
+    check_summary("gaptdar-shirt", &s, 28.93, 11.86, 3.42);
+    let angle = s.plane_angle_deg.expect("gaptdar reports its plane angle");
+    assert!(
+        angle < 15.3,
+        "voted planes {angle}° from the GT planes ≥ 15.3°"
+    );
 }
 
 #[test]
@@ -121,7 +129,8 @@ fn garmentnets_shirt_meets_its_thresholds_and_draws_its_surface() {
 
 #[test]
 fn gaptdar_and_garmentnets_shirt_are_their_tiny_presets() {
-    // Both were trained with `Config::tiny()` and stored in the flat (pre-split) config.json layout.
+    // Both were trained with `Config::tiny()`: GarmentNets' config.json is in the flat (pre-split) layout, GaPT-DAR's
+    // (retrained 2026-12-16) in the split one, its training settings in training.json.
     let gd: gaptdar::models::gaptdar::Config = gaptdar::hub::resolve("gaptdar-shirt")
         .unwrap()
         .config()

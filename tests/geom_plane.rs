@@ -422,6 +422,30 @@ fn xoz_plane_has_world_up_normal() {
 }
 
 #[test]
+fn xoy_plane_is_the_rest_garments_plane() {
+    // a flat garment in NOCS orientation (x left→right, y hem→collar, z thin) lies in xOy: its xOy projection
+    // keeps the in-plane layout, and d is its thickness coordinate
+    let pts = [
+        [0.0, 0.0, 0.5],
+        [1.0, 0.0, 0.5],
+        [0.0, 1.0, 0.52],
+        [1.0, 1.0, 0.48],
+    ];
+    let plane = Plane::xoy(&pts).unwrap();
+    assert_eq!(plane.normal(), [0.0, 0.0, 1.0]);
+    let abd = plane.project(&pts);
+    // (a, b) = (Δx, Δy) with e1 = x, e2 = z × x = y
+    for (p, q) in pts.iter().zip(&abd) {
+        assert!(
+            (q[0] - (p[0] - 0.5)).abs() < 1e-6 && (q[1] - (p[1] - 0.5)).abs() < 1e-6,
+            "{q:?}"
+        );
+        assert!((q[2] - (p[2] - 0.5)).abs() < 1e-6);
+    }
+    assert!(Plane::xoy(&[]).is_err());
+}
+
+#[test]
 fn pre_alignment_fits_footprints_and_matches_centres() {
     let mut r = rng(15);
     let src: Vec<[f32; 3]> = (0..100)

@@ -239,27 +239,13 @@ fn affine_theta_makes_the_warp_that_affine_map() {
     let ys: Vec<[f32; 2]> = xs.iter().map(|&p| map(p)).collect();
     let tps = Tps::new(4).unwrap();
     let theta = tps.affine_theta(&xs, &ys, 1).unwrap();
-    let dev = Device::Cpu;
-    let pts = Tensor::from_vec(
-        xs.iter().flatten().copied().collect::<Vec<f32>>(),
-        (1, 40, 2),
-        &dev,
-    )
-    .unwrap();
-    let th = Tensor::from_vec(theta, (1, 16, 2), &dev).unwrap();
-    let w: Vec<f32> = tps
-        .warp(&pts, &th)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap();
+    let w = warp_rows(&tps, &xs, &theta);
     for (i, y) in ys.iter().enumerate() {
         for k in 0..2 {
             assert!(
-                (w[2 * i + k] - y[k]).abs() < 1e-4,
+                (w[i][k] - y[k]).abs() < 1e-4,
                 "point {i}: {} vs {}",
-                w[2 * i + k],
+                w[i][k],
                 y[k]
             );
         }
@@ -267,4 +253,94 @@ fn affine_theta_makes_the_warp_that_affine_map() {
     // Too few points or mismatched sets are typed errors.
     assert!(tps.affine_theta(&xs[..2], &ys[..2], 1).is_err());
     assert!(tps.affine_theta(&xs, &ys[1..], 1).is_err());
+}
+
+/// Warps `xs` by `theta` (one batch element, f32).
+fn warp_rows(tps: &Tps, xs: &[[f32; 2]], theta: &[f32]) -> Vec<[f32; 2]> {
+    let g2 = tps.control_points().len();
+    let dev = Device::Cpu;
+    let pts = Tensor::from_vec(
+        xs.iter().flatten().copied().collect::<Vec<f32>>(),
+        (1, xs.len(), 2),
+        &dev,
+    )
+    .unwrap();
+    let th = Tensor::from_vec(theta.to_vec(), (1, g2, 2), &dev).unwrap();
+    let w: Vec<f32> = tps
+        .warp(&pts, &th)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    w.chunks(2).map(|c| [c[0], c[1]]).collect()
+}
+
+#[test]
+fn fit_theta_recovers_a_tps_warp_and_falls_back_to_its_prior() {
+    let tps = Tps::new(4).unwrap();
+    let mut r = rng(41);
+    // a genuinely non-affine warp: random control displacements of ±0.15
+    let truth: Vec<f32> = rand_vec(&mut r, 16 * 2)
+        .iter()
+        .map(|v| 0.15 * *v as f32)
+        .collect();
+    let xs: Vec<[f32; 2]> = rand_vec(&mut r, 2 * 400)
+        .chunks(2)
+        .map(|c| [c[0] as f32, c[1] as f32])
+        .collect();
+    let ys = warp_rows(&tps, &xs, &truth);
+    let prior = vec![0f32; 32];
+    // a tiny ridge: the correspondences decide, θ comes back
+    let fit = tps.fit_theta(&xs, &ys, 1, &prior, 1e-6).unwrap();
+    let worst = fit
+        .iter()
+        .zip(&truth)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(worst < 1e-3, "θ recovered to {worst}");
+    // the affine fit alone cannot reproduce it (the test would pass for an affine warp too otherwise)
+    let affine = tps.affine_theta(&xs, &ys, 1).unwrap();
+    let off = warp_rows(&tps, &xs, &affine)
+        .iter()
+        .zip(&ys)
+        .map(|(a, b)| (a[0] - b[0]).abs().max((a[1] - b[1]).abs()))
+        .fold(0f32, f32::max);
+    assert!(off > 0.02, "the truth is nearly affine: {off}");
+    // a huge ridge: θ stays at the prior
+    let stiff = tps.fit_theta(&xs, &ys, 1, &affine, 1e9).unwrap();
+    assert!(stiff.iter().zip(&affine).all(|(a, b)| (a - b).abs() < 1e-5));
+    // no correspondence near a corner: its control point stays near the prior with a moderate ridge
+    let half: Vec<usize> = (0..xs.len()).filter(|&i| xs[i][0] < 0.0).collect();
+    let (hx, hy): (Vec<_>, Vec<_>) = half.iter().map(|&i| (xs[i], ys[i])).unzip();
+    let partial = tps.fit_theta(&hx, &hy, 1, &prior, 0.1).unwrap();
+    // control point (x = 1, y = 1) is index 15
+    assert!(
+        partial[30].abs() < 0.3 && partial[31].abs() < 0.3,
+        "{:?}",
+        &partial[30..]
+    );
+    // typed errors: a prior of the wrong size, a zero ridge
+    assert!(tps.fit_theta(&xs, &ys, 1, &prior[..30], 0.1).is_err());
+    assert!(tps.fit_theta(&xs, &ys, 1, &prior, 0.0).is_err());
+}
+
+#[test]
+fn the_affine_ridge_keeps_the_identity_across_a_collapsed_set() {
+    // every source point on the line y = 0 (tracked NOCS collapsed), targets spread in y
+    let tps = Tps::new(4).unwrap();
+    let xs: Vec<[f32; 2]> = (0..50).map(|i| [-0.9 + 0.036 * i as f32, 0.0]).collect();
+    let ys: Vec<[f32; 2]> = xs
+        .iter()
+        .enumerate()
+        .map(|(i, p)| [p[0], if i % 2 == 0 { 0.3 } else { -0.3 }])
+        .collect();
+    let theta = tps.affine_theta_ridge(&xs, &ys, 1, 0.01).unwrap();
+    // the warp of a point off the line: its y keeps (about) the identity instead of being sent to 0
+    let w = warp_rows(&tps, &[[0.2, 0.8]], &theta);
+    assert!((w[0][1] - 0.8).abs() < 0.05, "{w:?}");
+    assert!((w[0][0] - 0.2).abs() < 0.05, "{w:?}");
+    // along the line the fit still follows the data (here: the identity in x)
+    let on = warp_rows(&tps, &[[0.5, 0.0]], &theta);
+    assert!((on[0][0] - 0.5).abs() < 1e-2, "{on:?}");
 }

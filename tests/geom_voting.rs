@@ -1,5 +1,6 @@
 //! Voting aggregation and losses (`gaptdar::models::gaptdar::voting`) against naive per-point loops, the GT round trip
-//! (perfect votes give back the GT plane), and f64 finite-difference gradients.
+//! (perfect votes give back the GT plane), sign invariance (a plane has no sign), and f64 finite-difference
+//! gradients.
 
 mod nn_common;
 
@@ -21,6 +22,23 @@ fn t3(v: &[Vec<[f64; 3]>]) -> Tensor {
 fn unit(v: [f64; 3]) -> [f64; 3] {
     let l = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
     v.map(|c| c / l)
+}
+
+/// The principal axis of `Σ w n nᵀ` by power iteration (naive reference for the aggregation's sign alignment).
+fn principal_axis(w: &[f64], n: &[[f64; 3]]) -> [f64; 3] {
+    let mut m = [[0.0; 3]; 3];
+    for (wi, v) in w.iter().zip(n) {
+        for r in 0..3 {
+            for c in 0..3 {
+                m[r][c] += wi * v[r] * v[c];
+            }
+        }
+    }
+    let mut x = [0.3, 0.5, 0.7];
+    for _ in 0..500 {
+        x = unit([0, 1, 2].map(|r| (0..3).map(|c| m[r][c] * x[c]).sum::<f64>()));
+    }
+    x
 }
 
 fn sigmoid(x: f64) -> f64 {
@@ -72,18 +90,29 @@ fn vote_plane_matches_a_naive_aggregation() {
     let (got_n, got_p) = (flat(&normals), flat(&pivots));
     for b in 0..2 {
         let any = logits[b].iter().any(|&x| sigmoid(x) > 0.5);
+        let w: Vec<f64> = (0..5)
+            .map(|i| {
+                if any {
+                    f64::from(u8::from(sigmoid(logits[b][i]) > 0.5))
+                } else {
+                    sigmoid(logits[b][i])
+                }
+            })
+            .collect();
+        let ns: Vec<[f64; 3]> = (0..5)
+            .map(|i| unit([0, 1, 2].map(|k| n[(b * 5 + i) * 3 + k])))
+            .collect();
+        let axis = principal_axis(&w, &ns);
         let mut s = [0.0; 3];
         for i in 0..5 {
-            let w = if any {
-                f64::from(u8::from(sigmoid(logits[b][i]) > 0.5))
-            } else {
-                sigmoid(logits[b][i])
-            };
-            let ni = unit([0, 1, 2].map(|k| n[(b * 5 + i) * 3 + k]));
+            let d: f64 = (0..3).map(|k| ns[i][k] * axis[k]).sum();
+            let sign = if d < 0.0 { -1.0 } else { 1.0 };
             for k in 0..3 {
-                s[k] += w * ni[k];
+                s[k] += w[i] * sign * ns[i][k];
             }
         }
+        // the plane's sign convention: the upper hemisphere
+        let s = gaptdar::geom::plane::orient_up(s);
         let want = unit(s);
         let best = (0..5)
             .max_by(|&i, &j| logits[b][i].total_cmp(&logits[b][j]))
@@ -192,7 +221,7 @@ fn vote_losses_match_naive_formulas() {
     for b in 0..2 {
         for i in 0..5 {
             let ni = unit([0, 1, 2].map(|k| n[(b * 5 + i) * 3 + k]));
-            ln += 1.0 - (0..3).map(|k| ni[k] * tn[b * 3 + k]).sum::<f64>();
+            ln += 1.0 - (0..3).map(|k| ni[k] * tn[b * 3 + k]).sum::<f64>().abs();
             lo += (0..3)
                 .map(|k| (o[(b * 5 + i) * 3 + k] - to[(b * 5 + i) * 3 + k]).abs())
                 .sum::<f64>();
@@ -217,6 +246,58 @@ fn vote_losses_match_naive_formulas() {
     assert!(
         VoteHeads::from_raw(&Tensor::zeros((1, 4, 6), DType::F32, &Device::Cpu).unwrap()).is_err()
     );
+}
+
+#[test]
+fn a_plane_has_no_sign_flipped_votes_give_the_same_plane_and_loss() {
+    let (points, heads, _) = example();
+    let raw = heads.normals.to_vec3::<f64>().unwrap();
+    // flip every other point's normal
+    let flipped: Vec<Vec<[f64; 3]>> = raw
+        .iter()
+        .map(|row| {
+            row.iter()
+                .enumerate()
+                .map(|(i, v)| {
+                    let s = if i % 2 == 0 { -1.0 } else { 1.0 };
+                    [s * v[0], s * v[1], s * v[2]]
+                })
+                .collect()
+        })
+        .collect();
+    let other = VoteHeads {
+        normals: t3(&flipped),
+        ..heads.clone()
+    };
+    let (n1, p1) = vote_plane(&points, &heads).unwrap();
+    let (n2, p2) = vote_plane(&points, &other).unwrap();
+    let (n1, n2) = (flat(&n1), flat(&n2));
+    assert!(
+        n1.iter().zip(&n2).all(|(a, b)| (a - b).abs() < 1e-12),
+        "{n1:?} vs {n2:?}"
+    );
+    assert_eq!(flat(&p1), flat(&p2));
+    // normals on the upper hemisphere
+    assert!(n1[1] > 0.0 && n1[4] >= 0.0);
+    // a naive mean of the flipped votes would have cancelled: batch 0's normals 0 and 1 point the other way
+    let targets = VoteTargets {
+        normals: Tensor::new(&[[0.0f64, 1.0, 0.0], [0.6, 0.0, 0.8]], &Device::Cpu).unwrap(),
+        offsets: Tensor::zeros((2, 5, 3), DType::F64, &Device::Cpu).unwrap(),
+        heat: Tensor::zeros((2, 5), DType::F64, &Device::Cpu).unwrap(),
+    };
+    let (l1, l2) = (
+        vote_losses(&heads, &targets)
+            .unwrap()
+            .normal
+            .to_scalar::<f64>()
+            .unwrap(),
+        vote_losses(&other, &targets)
+            .unwrap()
+            .normal
+            .to_scalar::<f64>()
+            .unwrap(),
+    );
+    assert!((l1 - l2).abs() < 1e-12 && l1 > 0.1, "{l1} vs {l2}");
 }
 
 #[test]
@@ -246,7 +327,8 @@ fn vote_gradients_match_finite_differences() {
     assert!(err < 1e-5, "vote_plane: worst relative FD error {err}");
     let mut r = rng(24);
     let targets = VoteTargets {
-        normals: Tensor::new(&[[0.0f64, 1.0, 0.0], [0.6, 0.0, 0.8]], &Device::Cpu).unwrap(),
+        // no vote at cos = 0 with its target, where 1 − |cos| has its kink
+        normals: Tensor::new(&[[0.2f64, 0.9, 0.39], [0.6, 0.3, 0.74]], &Device::Cpu).unwrap(),
         offsets: rand_t(&mut r, &[2, 5, 3], DType::F64),
         heat: ((rand_t(&mut r, &[2, 5], DType::F64) + 1.0).unwrap() * 0.5).unwrap(),
     };

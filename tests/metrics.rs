@@ -94,6 +94,8 @@ fn report_summarises_like_pandas() {
         d_chamf: c,
         d_corr: r,
         surface_chamf: None,
+        plane_angle_deg: None,
+        queries_outside: None,
     };
     let report = Report::new(vec![
         rec("a", 0.01, 0.02, 0.03),
@@ -116,6 +118,35 @@ fn report_summarises_like_pandas() {
     let v: serde_json::Value = serde_json::from_str(&json).unwrap();
     assert_eq!(v["records"][2]["d_corr"], serde_json::Value::Null);
     assert_eq!(v["summary"]["accuracy"]["A@8cm"], 1.0 / 3.0);
+    // no plane angles recorded: no plane field
+    assert!(s.plane_angle_deg.is_none() && v["summary"].get("plane_angle_deg").is_none());
+    let with_planes = Report::new(vec![
+        FrameRecord {
+            plane_angle_deg: Some(10.0),
+            ..rec("a", 0.01, 0.02, 0.03)
+        },
+        FrameRecord {
+            plane_angle_deg: Some(f64::NAN),
+            ..rec("b", 0.01, 0.02, 0.03)
+        },
+        FrameRecord {
+            plane_angle_deg: Some(30.0),
+            ..rec("c", 0.01, 0.02, 0.03)
+        },
+    ]);
+    assert_eq!(with_planes.summary.plane_angle_deg, Some(20.0));
+}
+
+#[test]
+fn plane_angles_are_sign_free() {
+    use gaptdar::metrics::plane_angle_deg;
+    assert!(plane_angle_deg([0.0, 1.0, 0.0], [0.0, 1.0, 0.0]).abs() < 1e-9);
+    // a plane has no sign: n and −n are the same plane
+    assert!(plane_angle_deg([0.0, 1.0, 0.0], [0.0, -1.0, 0.0]).abs() < 1e-9);
+    assert!((plane_angle_deg([0.0, 1.0, 0.0], [1.0, 0.0, 0.0]) - 90.0).abs() < 1e-9);
+    // lengths do not matter; 45° either way
+    assert!((plane_angle_deg([0.0, 2.0, 0.0], [1.0, -1.0, 0.0]) - 45.0).abs() < 1e-6);
+    assert!(plane_angle_deg([0.0, 0.0, 0.0], [1.0, 0.0, 0.0]).is_nan());
 }
 
 #[test]

@@ -137,8 +137,14 @@ fn both_models_share_one_fusion_stage() {
     let mut gt_cfg = gaptdar::models::garmenttracking::Config::tiny();
     gt_cfg.fusion.num_points = 256;
     gt_cfg.fusion.num_mesh_queries = 256;
-    let mut cfg = test_config();
-    cfg.fusion = gt_cfg.fusion.clone();
+    let cfg = test_config();
+    // One preset: the same fusion config and decoding in both models' tiny() (GarmentTracking's run T1).
+    assert_eq!(
+        cfg.fusion, gt_cfg.fusion,
+        "the presets' fusion stages drifted apart"
+    );
+    assert_eq!(cfg.inference.decoding, gt_cfg.inference.decoding);
+    assert!(cfg.fusion.canonical_yaw && cfg.fusion.nocs_logit_prior > 0.0);
     let vm = VarMap::new();
     let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
     let gt = gaptdar::models::garmenttracking::GarmentTracking::new(&gt_cfg, vb.clone()).unwrap();

@@ -220,10 +220,10 @@ fn canonical_yaw_makes_the_loss_independent_of_the_garments_yaw() {
             .unwrap()
     };
     let cfg = test_config();
-    assert!(cfg.canonical_yaw);
+    assert!(cfg.fusion.canonical_yaw);
     // Without it a turn changes the loss (faintly, with these weights: compare against that).
     let mut plain = cfg.clone();
-    plain.canonical_yaw = false;
+    plain.fusion.canonical_yaw = false;
     let seen = (loss(&plain, 0.0) - loss(&plain, 0.9)).abs();
     assert!(seen > 0.0);
     let base = loss(&cfg, 0.0);

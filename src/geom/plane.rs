@@ -186,6 +186,14 @@ impl Plane {
         check_points(points, "xOz plane")?;
         Plane::new([0.0, 1.0, 0.0], centroid(points).map(|x| x as f32))
     }
+
+    /// The xOy plane through the centroid (normal = z): the table plane's equivalent for points in NOCS
+    /// orientation (x left→right, y hem→collar, z back→front), where a garment at rest lies in xOy. The mesh
+    /// stream of GaPT-DAR's xOz ablation (its pre-aligned queries keep the NOCS orientation).
+    pub fn xoy(points: &[[f32; 3]]) -> Result<Self> {
+        check_points(points, "xOy plane")?;
+        Plane::new([0.0, 0.0, 1.0], centroid(points).map(|x| x as f32))
+    }
 }
 
 /// The mean of `points` (non-empty) in f64.

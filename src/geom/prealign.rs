@@ -41,8 +41,9 @@ fn centre_and_extents(points: &[[f32; 3]]) -> Result<([f32; 3], [f32; 3])> {
 }
 
 impl PreAlignment {
-    /// Fits eq. (3) from the source (`P′_{k+1}`, the complete mesh NOCS) and the target (`P*_{k+1}`, the predicted
-    /// PC NOCS). Fails on empty or non-finite sets, or a source whose second-largest extent is zero (a line or a
+    /// Fits eq. (3) from the source (`P′_{k+1}`, the complete mesh NOCS) onto the target: any point set; GaPT-DAR
+    /// passes the frame's observed task-space points, not the PC NOCS the paper's notation suggests
+    /// (docs/gaptdar.md, "Pre-alignment"). Fails on empty or non-finite sets, or a source whose second-largest extent is zero (a line or a
     /// point has no aspect ratio). A target with a zero extent gives `s = 0` only if its footprint is degenerate.
     pub fn fit(source: &[[f32; 3]], target: &[[f32; 3]]) -> Result<Self> {
         check_points(source, "pre-alignment source")?;

@@ -166,20 +166,30 @@ impl Tps {
     /// control displacements θ = `A c + t − c` (B·g²·2 values, θ's layout): the TPS reproduces an affine map
     /// exactly, so `warp(from, θ)` is that affine map. GaPT-DAR starts its θ here (docs/gaptdar.md).
     pub fn affine_theta(&self, from: &[[f32; 2]], to: &[[f32; 2]], b: usize) -> Result<Vec<f32>> {
-        let control = &self.control;
-        if b == 0 || from.len() != to.len() || !from.len().is_multiple_of(b) || from.len() < 3 * b {
-            return Err(Error::invalid(format!(
-                "TPS affine fit: {} and {} points for {b} batch elements (at least 3 each)",
-                from.len(),
-                to.len()
-            )));
-        }
-        let n = from.len() / b;
-        let mut out = Vec::with_capacity(b * control.len() * 2);
+        self.affine_theta_ridge(from, to, b, 0.0)
+    }
+
+    /// [`Tps::affine_theta`] with `A` pulled towards the identity by a ridge of weight `ridge · N`
+    /// (`‖A − I‖²`, the translation free): a `from` set that collapses onto a line (tracked NOCS that have drifted
+    /// to one colour) then keeps the identity across the line instead of sending every point onto it.
+    pub fn affine_theta_ridge(
+        &self,
+        from: &[[f32; 2]],
+        to: &[[f32; 2]],
+        b: usize,
+        ridge: f64,
+    ) -> Result<Vec<f32>> {
+        let n = self.check_fit("TPS affine fit", from, to, b)?;
+        let lambda = ridge.max(0.0) * n as f64;
+        let mut out = Vec::with_capacity(b * self.control.len() * 2);
         for i in 0..b {
             // Normal equations of [x, y, 1] · W = target, W (3 × 2); a small ridge keeps degenerate sets solvable.
             let mut xtx = nalgebra::Matrix3::<f64>::identity() * 1e-6;
             let mut xty = nalgebra::Matrix3x2::<f64>::zeros();
+            for k in 0..2 {
+                xtx[(k, k)] += lambda;
+                xty[(k, k)] += lambda;
+            }
             for (p, q) in from[i * n..(i + 1) * n].iter().zip(&to[i * n..(i + 1) * n]) {
                 let x = nalgebra::Vector3::new(f64::from(p[0]), f64::from(p[1]), 1.0);
                 let y = nalgebra::RowVector2::new(f64::from(q[0]), f64::from(q[1]));
@@ -193,7 +203,7 @@ impl Tps {
             if w.iter().any(|v| !v.is_finite()) {
                 return Err(Error::invalid("TPS affine initialisation: non-finite map"));
             }
-            for c in control {
+            for c in &self.control {
                 let x = nalgebra::RowVector3::new(c[0], c[1], 1.0);
                 let y = x * w;
                 out.push((y[0] - c[0]) as f32);
@@ -201,5 +211,82 @@ impl Tps {
             }
         }
         Ok(out)
+    }
+
+    /// Per batch element, the control displacements θ whose warp best maps `from` onto `to` (B·N rows each) in
+    /// least squares, pulled towards `prior` (B·g²·2 values, θ's layout; e.g. [`Tps::affine_theta_ridge`]) by a
+    /// ridge of weight `ridge · N / g²`: `(AᵀA + λI) θ = Aᵀ(to − from) + λ θ_prior` per axis, with `A` (N × g²) the
+    /// warp's linear map from θ to the displacements at `from`. The ridge holds control points that no
+    /// correspondence reaches near the prior. GaPT-DAR starts its θ here when `tps_fit_ridge > 0` (docs/gaptdar.md, "TPS initialisation").
+    pub fn fit_theta(
+        &self,
+        from: &[[f32; 2]],
+        to: &[[f32; 2]],
+        b: usize,
+        prior: &[f32],
+        ridge: f64,
+    ) -> Result<Vec<f32>> {
+        let n = self.check_fit("TPS fit", from, to, b)?;
+        let g2 = self.control.len();
+        if prior.len() != b * g2 * 2 || !(ridge > 0.0 && ridge.is_finite()) {
+            return Err(Error::invalid(format!(
+                "TPS fit: prior of {} values for {b} × {g2} × 2, ridge {ridge} (must be > 0)",
+                prior.len()
+            )));
+        }
+        let solve =
+            nalgebra::DMatrix::from_row_slice(g2 + 3, g2, &self.solve.to_vec2::<f64>()?.concat());
+        let lambda = ridge * n as f64 / g2 as f64;
+        let mut out = Vec::with_capacity(b * g2 * 2);
+        for i in 0..b {
+            let pts = &from[i * n..(i + 1) * n];
+            let mut phi = nalgebra::DMatrix::<f64>::zeros(n, g2 + 3);
+            for (r, p) in pts.iter().enumerate() {
+                let (x, y) = (f64::from(p[0]), f64::from(p[1]));
+                for (j, c) in self.control.iter().enumerate() {
+                    phi[(r, j)] = kernel((x - c[0]).powi(2) + (y - c[1]).powi(2));
+                }
+                phi[(r, g2)] = 1.0;
+                phi[(r, g2 + 1)] = x;
+                phi[(r, g2 + 2)] = y;
+            }
+            let a = phi * &solve; // (N, g²)
+            let mut rhs = nalgebra::DMatrix::<f64>::zeros(n, 2);
+            for (r, (p, q)) in pts.iter().zip(&to[i * n..(i + 1) * n]).enumerate() {
+                for k in 0..2 {
+                    rhs[(r, k)] = f64::from(q[k]) - f64::from(p[k]);
+                }
+            }
+            let theta0 =
+                nalgebra::DMatrix::from_fn(g2, 2, |r, k| f64::from(prior[(i * g2 + r) * 2 + k]));
+            let lhs = a.transpose() * &a + nalgebra::DMatrix::<f64>::identity(g2, g2) * lambda;
+            let rhs = a.transpose() * rhs + theta0 * lambda;
+            let theta = lhs
+                .cholesky()
+                .ok_or_else(|| {
+                    Error::invalid("TPS fit: the regularised system is not positive definite")
+                })?
+                .solve(&rhs);
+            if theta.iter().any(|v| !v.is_finite()) {
+                return Err(Error::invalid("TPS fit: non-finite displacements"));
+            }
+            for r in 0..g2 {
+                out.push(theta[(r, 0)] as f32);
+                out.push(theta[(r, 1)] as f32);
+            }
+        }
+        Ok(out)
+    }
+
+    /// Checks a fit's point sets (`b` elements of at least 3 finite rows each) and returns the rows per element.
+    fn check_fit(&self, what: &str, from: &[[f32; 2]], to: &[[f32; 2]], b: usize) -> Result<usize> {
+        if b == 0 || from.len() != to.len() || !from.len().is_multiple_of(b) || from.len() < 3 * b {
+            return Err(Error::invalid(format!(
+                "{what}: {} and {} points for {b} batch elements (at least 3 each)",
+                from.len(),
+                to.len()
+            )));
+        }
+        Ok(from.len() / b)
     }
 }

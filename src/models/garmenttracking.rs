@@ -21,11 +21,9 @@
 use crate::contracts::{
     tracked_queries, Observation, PairBatch, PairSizes, PoseTracker, Prediction, Trainable,
 };
-use crate::geom::local_frame::{fit_clouds, to_local_clouds, LocalFrame};
+use crate::geom::local_frame::LocalFrame;
 use crate::hub::ModelConfig;
-use crate::models::fusion::{
-    check_batch, Batch, FusionConfig, FusionStage, NocsDecoding, NocsHead, Output,
-};
+use crate::models::fusion::{check_batch, Batch, FusionConfig, FusionStage, NocsDecoding, Output};
 use crate::nn::bins::{nocs_bin, rows, to_rows};
 use crate::nn::dense3d::{UNet3D, UNet3DConfig};
 use crate::nn::grid::{grid_index, scatter_max_volume, trilinear_sample};
@@ -89,13 +87,6 @@ pub struct Config {
     /// back (docs/models.md, "Decisions"). Off in `paper()`, on in `tiny()`.
     #[serde(default)]
     pub warp_centered: bool,
-    /// Not in the released code: both frames of a pair are taken into frame k+1's local frame on the table (its
-    /// centroid, and the yaw that puts the principal axis of its horizontal spread along +x,
-    /// [`crate::geom::local_frame`]) before the network, and the warp output back to the world. Garments lie on the
-    /// table at any yaw; without it the warp field must learn rotation equivariance (docs/models.md, run C4).
-    /// Off in `paper()`, on in `tiny()`.
-    #[serde(default)]
-    pub canonical_yaw: bool,
     /// Not in the released code: the warp decoder predicts an offset from a base position, the Gaussian-weighted
     /// mean (σ = [`Config::warp_base_sigma`], NOCS units) of the observed positions of the `warp_base_knn` points
     /// whose NOCS are nearest the query, and sees that base and the NOCS distance to the nearest point; 0 = off
@@ -138,7 +129,6 @@ impl Config {
             unet: UNet3DConfig::paper(),
             warp_hidden: [256, 256],
             warp_centered: false,
-            canonical_yaw: false,
             warp_base_knn: 0,
             warp_base_sigma: default_warp_base_sigma(),
             inference: InferenceOptions::default(),
@@ -151,11 +141,7 @@ impl Config {
     pub fn tiny() -> Self {
         Config {
             model: MODEL_NAME.into(),
-            fusion: FusionConfig {
-                nocs_logit_prior: 0.03,
-                nocs_prior_floor: 0.2,
-                ..FusionConfig::tiny()
-            },
+            fusion: FusionConfig::tiny(),
             volume_size: 16,
             volume_hidden: 64,
             unet: UNet3DConfig {
@@ -167,15 +153,10 @@ impl Config {
             },
             warp_hidden: [64, 64],
             warp_centered: true,
-            canonical_yaw: true,
             warp_base_knn: 8,
             warp_base_sigma: default_warp_base_sigma(),
             inference: InferenceOptions {
-                decoding: NocsDecoding {
-                    soft_decode_window: 2,
-                    tracked_nocs_head: NocsHead::Ensemble,
-                    report_decode_window: None,
-                },
+                decoding: NocsDecoding::tracking(),
             },
             training: TrainingSettings::default(),
         }
@@ -472,21 +453,9 @@ impl GarmentTracking {
         )
     }
 
-    /// The batch in each pair's local frame (frame k+1's, [`Config::canonical_yaw`]), and the frames; the batch
-    /// itself and world frames when the option is off.
+    /// The batch in each pair's local frame ([`FusionStage::localise`]), and the frames.
     pub fn localise(&self, x: &Batch) -> (Batch, Vec<LocalFrame>) {
-        let b = x.batch_size.max(1);
-        if !self.cfg.canonical_yaw {
-            return (x.clone(), vec![LocalFrame::WORLD; b]);
-        }
-        let (pos2, frames) = fit_clouds(&x.pos2, b, true, true);
-        let mut y = x.clone();
-        y.pos1 = to_local_clouds(&x.pos1, &frames);
-        y.pos2 = pos2;
-        if !x.gt_mesh_points.is_empty() {
-            y.gt_mesh_points = to_local_clouds(&x.gt_mesh_points, &frames);
-        }
-        (y, frames)
+        self.fusion.localise(x)
     }
 
     /// The training loss, stage 3 teacher-forced with GT point and mesh NOCS.

@@ -10,6 +10,7 @@ pub mod refiner;
 pub use predictor::nocs_log_prior;
 
 use crate::contracts::{Observation, PairBatch, PairSizes, NUM_PRESAMPLE};
+use crate::geom::local_frame::{fit_clouds, to_local_clouds, LocalFrame};
 use crate::nn::bins::{bin_cross_entropy, decode_bins, rows, to_rows};
 use crate::nn::resunet::ResUNetConfig;
 use crate::{Error, Result};
@@ -75,6 +76,16 @@ pub struct NocsDecoding {
 }
 
 impl NocsDecoding {
+    /// The CPU presets' decoding (GarmentTracking's run T1, shared by GaPT-DAR's `tiny()`): both heads' ensemble,
+    /// soft-decoded within 2 bins of the argmax.
+    pub fn tracking() -> Self {
+        NocsDecoding {
+            soft_decode_window: 2,
+            tracked_nocs_head: NocsHead::Ensemble,
+            report_decode_window: None,
+        }
+    }
+
     /// Point NOCS rows from logits (B, N, bins, 3), by [`NocsDecoding::soft_decode_window`].
     pub fn decode_point_nocs(&self, logits: &Tensor) -> Result<Vec<[f32; 3]>> {
         decode_window(logits, self.soft_decode_window)
@@ -169,6 +180,13 @@ pub struct FusionConfig {
     /// (docs/models.md, "Decisions"). 0 = the bare Gaussian.
     #[serde(default)]
     pub nocs_prior_floor: f64,
+    /// Not in the released code: both frames of a pair are taken into frame k+1's local frame on the table (its
+    /// centroid, and the yaw that puts the principal axis of its horizontal spread along +x,
+    /// [`crate::geom::local_frame`]) before the network ([`FusionStage::localise`]); a model's task-space outputs go
+    /// back to the world. Garments lie on the table at any yaw; without it the network must learn rotation
+    /// equivariance (docs/models.md, run C4). Off in `paper()`, on in `tiny()`.
+    #[serde(default)]
+    pub canonical_yaw: bool,
     /// Fused per-point feature width.
     pub feature_dim: usize,
     /// NOCS bins per axis.
@@ -200,6 +218,7 @@ impl FusionConfig {
             search_nocs_prior: false,
             nocs_logit_prior: 0.0,
             nocs_prior_floor: 0.0,
+            canonical_yaw: false,
             feature_dim: 128,
             nocs_bins: 64,
             refiner_point: [256, 256, 1024],
@@ -210,8 +229,9 @@ impl FusionConfig {
         }
     }
 
-    /// The CPU preset: 1000 points, 2000 queries, 5 mm voxels, d = 32, features 64, narrow refiner, and the
-    /// nearest-previous-NOCS prior on the search side (docs/models.md has the measurements behind it).
+    /// The CPU preset: 1000 points, 2000 queries, 5 mm voxels, d = 32, features 64, narrow refiner, the
+    /// nearest-previous-NOCS prior on the search side, the robust logit prior (σ 0.03, ε 0.2) and the canonical yaw:
+    /// GarmentTracking's run T1, which GaPT-DAR's `tiny()` shares (docs/models.md has the measurements behind it).
     pub fn tiny() -> Self {
         let mut backbone = ResUNetConfig::small();
         backbone.out_channels = 32;
@@ -225,8 +245,9 @@ impl FusionConfig {
             dropout: 0.0,
             attention_temperature: 1.0,
             search_nocs_prior: true,
-            nocs_logit_prior: 0.0,
-            nocs_prior_floor: 0.0,
+            nocs_logit_prior: 0.03,
+            nocs_prior_floor: 0.2,
+            canonical_yaw: true,
             feature_dim: 64,
             nocs_bins: 64,
             refiner_point: [64, 64, 128],
@@ -406,6 +427,24 @@ impl FusionStage {
             refined_mesh_nocs,
             features,
         })
+    }
+
+    /// The batch in each pair's local frame (frame k+1's, [`FusionConfig::canonical_yaw`]), and the frames; the
+    /// batch itself and world frames when the option is off. Moves `pos1`, `pos2` and `gt_mesh_points`; NOCS and
+    /// plane targets stay as they are.
+    pub fn localise(&self, x: &Batch) -> (Batch, Vec<LocalFrame>) {
+        let b = x.batch_size.max(1);
+        if !self.cfg.canonical_yaw {
+            return (x.clone(), vec![LocalFrame::WORLD; b]);
+        }
+        let (pos2, frames) = fit_clouds(&x.pos2, b, true, true);
+        let mut y = x.clone();
+        y.pos1 = to_local_clouds(&x.pos1, &frames);
+        y.pos2 = pos2;
+        if !x.gt_mesh_points.is_empty() {
+            y.gt_mesh_points = to_local_clouds(&x.gt_mesh_points, &frames);
+        }
+        (y, frames)
     }
 
     /// The stage's loss terms `(CE, refined CE, mesh NOCS MSE)` against the batch's targets.

@@ -15,6 +15,10 @@ use crate::nn::grid2d::{bilinear_sample, splat_bilinear, GridBox};
 use crate::nn::ops;
 use crate::Result;
 
+/// Weight (× N) of the affine start's pull towards the identity (the pre-alignment) when the TPS fit is on:
+/// ≈ 5 % of a spread-out set's `Σ x xᵀ` (normalised coordinates, variance ≈ 0.2), decisive only for a collapsed one.
+const AFFINE_RIDGE: f64 = 0.01;
+
 impl GaptDar {
     // -- §4.2 voting-based projection ---------------------------------------------------------------------------
 
@@ -32,7 +36,8 @@ impl GaptDar {
         let centred = |p: &Tensor, k: usize| -> Result<Tensor> {
             Ok((p - ops::expand_points(&ops::mean_points(p)?, k)?)?)
         };
-        let obs_in = Tensor::cat(&[features, &centred(pos2, n)?], 2)?;
+        // Detached: the voting losses train the heads, not the fused features (docs/gaptdar.md, "Voting").
+        let obs_in = Tensor::cat(&[&features.detach(), &centred(pos2, n)?], 2)?;
         let mesh_in = Tensor::cat(&[&centred(aligned, m)?, queries], 2)?;
         Ok((
             self.vote_observed.forward(&obs_in, train)?,
@@ -57,23 +62,25 @@ impl GaptDar {
                 ))
             }
             p => {
-                let fit = |t: &Tensor| -> Result<BatchPlanes> {
+                // xOz: the table plane for the observed (task-space) stream, its NOCS-orientation equivalent xOy
+                // for the pre-aligned mesh stream (docs/gaptdar.md, "Ablation planes").
+                let fit = |t: &Tensor, mesh: bool| -> Result<BatchPlanes> {
                     let b = t.dim(0)?;
                     let all = to_rows(t)?;
                     let k = all.len() / b;
                     let planes = (0..b)
                         .map(|i| {
                             let pts = &all[i * k..(i + 1) * k];
-                            if p == Projection::Svd {
-                                Plane::svd(pts)
-                            } else {
-                                Plane::xoz(pts)
+                            match (p, mesh) {
+                                (Projection::Svd, _) => Plane::svd(pts),
+                                (_, false) => Plane::xoz(pts),
+                                (_, true) => Plane::xoy(pts),
                             }
                         })
                         .collect::<Result<Vec<_>>>()?;
                     planes_tensor(&planes, &self.device)
                 };
-                Ok((fit(pos2)?, fit(aligned)?))
+                Ok((fit(pos2, false)?, fit(aligned, true)?))
             }
         }
     }
@@ -152,10 +159,20 @@ impl GaptDar {
         let points = planes.0.unproject(&Tensor::cat(&[&ab, &depth], 2)?)?;
         let view = (!train)
             .then(|| -> Result<PlaneView> {
+                let mesh_after = to_rows2(&warped)?;
                 Ok(PlaneView {
+                    queries_outside: mesh_after
+                        .iter()
+                        .filter(|p| p[0].abs() > 1.0 || p[1].abs() > 1.0)
+                        .count(),
                     observed: to_rows2(&sw2)?,
                     mesh_before: to_rows2(&sm2)?,
-                    mesh_after: to_rows2(&warped)?,
+                    mesh_after,
+                    // row 2 of the first element's basis: u (tracking runs one element)
+                    normal: {
+                        let u: Vec<f32> = planes.0.basis().get(0)?.get(2)?.to_vec1()?;
+                        [u[0], u[1], u[2]]
+                    },
                 })
             })
             .transpose()?;
@@ -172,8 +189,9 @@ impl GaptDar {
     }
 
     /// §4.3: the 2D PointNet features of both projections (`sw2`, `sm2`: normalised plane coordinates), their
-    /// correlation on the TPS control grid and the regressed θ (B, g², 2), started at the least-squares affine map
-    /// from the observed points' mesh-plane positions `spn` where given; and the mesh stream's features (B, M, C).
+    /// correlation on the TPS control grid and the regressed θ (B, g², 2), started at the fit from the observed
+    /// points' mesh-plane positions `spn` to their observed-plane ones where given ([`GaptDar::theta_start`]); and
+    /// the mesh stream's features (B, M, C).
     fn tps_theta(
         &self,
         sw2: &Tensor,
@@ -184,27 +202,49 @@ impl GaptDar {
         train: bool,
     ) -> Result<(Tensor, Tensor)> {
         let b = sw2.dim(0)?;
+        let g = self.cfg.tps_grid;
         let fw = self
             .pointnet_observed
             .forward_t(&Tensor::cat(&[sw2, point_nocs], 2)?, train)?;
         let fm = self
             .pointnet_mesh
             .forward_t(&Tensor::cat(&[sm2, queries], 2)?, train)?;
-        let g = self.cfg.tps_grid;
+        let start = spn.map(|spn| self.theta_start(spn, sw2)).transpose()?;
+        // Correlate where the start puts the queries, so that one grid cell holds the same garment part in both
+        // streams (docs/gaptdar.md, "Correlation after alignment"); as printed: the mesh plane's own coordinates.
+        let mesh_at = match &start {
+            Some(t0) if self.cfg.correlate_aligned => self.tps.warp(sm2, t0)?.detach(),
+            _ => sm2.clone(),
+        };
         let unit = GridBox::unit();
         let (pw, _) = splat_bilinear(sw2, &fw, &unit, g, g)?.mean(1e-3)?;
-        let (pm, _) = splat_bilinear(sm2, &fm, &unit, g, g)?.mean(1e-3)?;
+        let (pm, _) = splat_bilinear(&mesh_at, &fm, &unit, g, g)?.mean(1e-3)?;
         let c = fw.dim(2)?;
         // (B, C, g, g) ⊙ (B, C, g, g) -> (B, C·g²) -> θ (B, g², 2)
         let corr = (pw * pm)?.reshape((b, c * g * g))?;
         let mut theta = self.regressor.forward(&corr)?.reshape((b, g * g, 2))?;
-        if let Some(spn) = spn {
-            // The observed points' NOCS, pre-aligned and projected on the mesh plane, pair each point's mesh-plane
-            // position with its observed-plane one: their least-squares affine map starts θ.
-            let init = self.tps.affine_theta(&to_rows2(spn)?, &to_rows2(sw2)?, b)?;
-            theta = (theta + Tensor::from_vec(init, (b, g * g, 2), &self.device)?)?;
+        if let Some(t0) = start {
+            theta = (theta + t0)?;
         }
         Ok((theta, fm))
+    }
+
+    /// θ's start (B, g², 2): the observed points' NOCS, pre-aligned and projected on the mesh plane (`spn`), pair
+    /// each point's mesh-plane position with its observed-plane one (`sw2`); their least-squares affine map, and with
+    /// `tps_fit_ridge > 0` the regularised TPS fit on top of it, with the affine part pulled towards the
+    /// pre-alignment so that collapsed NOCS cannot flatten it (docs/gaptdar.md, "TPS initialisation").
+    fn theta_start(&self, spn: &Tensor, sw2: &Tensor) -> Result<Tensor> {
+        let b = sw2.dim(0)?;
+        let g2 = self.cfg.tps_grid * self.cfg.tps_grid;
+        let (from, to) = (to_rows2(spn)?, to_rows2(sw2)?);
+        let ridge = f64::from(self.cfg.tps_fit_ridge);
+        let init = if ridge > 0.0 {
+            let affine = self.tps.affine_theta_ridge(&from, &to, b, AFFINE_RIDGE)?;
+            self.tps.fit_theta(&from, &to, b, &affine, ridge)?
+        } else {
+            self.tps.affine_theta(&from, &to, b)?
+        };
+        Ok(Tensor::from_vec(init, (b, g2, 2), &self.device)?)
     }
 
     /// §4.4: the observed depths (cm; `sw` holds (a, b, d) in metres, `sw2` the normalised (a, b)) and the

@@ -112,6 +112,10 @@ fn voting() -> Projection {
     Projection::Voting
 }
 
+fn teacher() -> Forcing {
+    Forcing::Teacher
+}
+
 fn tps2d() -> Deformation {
     Deformation::Tps2d
 }
@@ -131,6 +135,19 @@ fn yes() -> bool {
     true
 }
 
+/// What the deformation stage is trained on ([`TrainingSettings::forcing`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Forcing {
+    /// Teacher forcing: the GT planes and the GT point NOCS (how the checkpoints before session 8 were trained).
+    Teacher,
+    /// What inference gives it: the planes of the configured projection (the voted ones, detached) and the
+    /// fusion stage's own decoded point NOCS, so that the TPS and depth heads learn on the inputs they track with
+    /// (docs/gaptdar.md, "Training on the inference planes").
+    #[default]
+    Inference,
+}
+
 /// How GaPT-DAR trains (`training.json`): loss weights, the voting targets' σ, the GT plane search.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
@@ -141,6 +158,10 @@ pub struct TrainingSettings {
     /// the deformation ablation. Absent: on (how every checkpoint so far was trained).
     #[serde(default = "yes")]
     pub aux_direct_head: bool,
+    /// What the deformation stage sees in training. Absent: teacher forcing (how every checkpoint before this
+    /// field was trained).
+    #[serde(default = "teacher")]
+    pub forcing: Forcing,
     /// GT plane search: candidate normals.
     pub gt_plane_candidates: usize,
     /// GT plane search: raster resolution.
@@ -155,6 +176,7 @@ impl TrainingSettings {
         TrainingSettings {
             heat_sigma: 0.05,
             aux_direct_head: true,
+            forcing: Forcing::Inference,
             gt_plane_candidates: 1024,
             gt_plane_resolution: 128,
             loss_weights: LossWeights::default_weights(),
@@ -197,6 +219,16 @@ pub struct Config {
     /// regressor's residual (docs/gaptdar.md, "TPS initialisation"); off: the regressor alone, as printed.
     #[serde(default)]
     pub tps_affine_init: bool,
+    /// Not in the paper: with the affine start on, θ starts at the least-squares TPS fit to the same
+    /// correspondences, pulled towards the affine map by a ridge of this weight (× N / g²); 0 = the affine map
+    /// alone (how checkpoints before this field were built; docs/gaptdar.md, "TPS initialisation").
+    #[serde(default)]
+    pub tps_fit_ridge: f32,
+    /// The correlation layer pools the mesh stream where θ's start puts it in the observed plane, so that one
+    /// grid cell holds the same garment part in both streams; off: at the mesh plane's own coordinates, as printed
+    /// (and as checkpoints before this field were built; docs/gaptdar.md, "Correlation after alignment").
+    #[serde(default)]
+    pub correlate_aligned: bool,
     /// Hidden widths of the θ regressor.
     pub regressor_hidden: [usize; 2],
     /// Depth map edge (H = W).
@@ -242,6 +274,8 @@ impl Config {
             pointnet2d: [128, 256],
             tps_grid: 6,
             tps_affine_init: true,
+            tps_fit_ridge: 0.1,
+            correlate_aligned: true,
             regressor_hidden: [512, 256],
             depth_grid: 64,
             depth_channels: 64,
@@ -250,8 +284,8 @@ impl Config {
         }
     }
 
-    /// The CPU preset on [`FusionConfig::tiny`] (the bundled `gaptdar-shirt` was trained with it; GarmentTracking's
-    /// `tiny()` adds the robust logit prior on top of the same stage).
+    /// The CPU preset on [`FusionConfig::tiny`] with [`NocsDecoding::tracking`]: the same fusion stage and decoding
+    /// as GarmentTracking's `tiny()` (its run T1), so the two cannot drift apart.
     pub fn tiny() -> Self {
         Config {
             model: MODEL_NAME.into(),
@@ -260,10 +294,15 @@ impl Config {
             pointnet2d: [32, 32],
             tps_grid: 5,
             tps_affine_init: true,
+            tps_fit_ridge: 0.1,
+            correlate_aligned: true,
             regressor_hidden: [128, 64],
             depth_grid: 32,
             depth_channels: 16,
-            inference: InferenceOptions::default(),
+            inference: InferenceOptions {
+                decoding: NocsDecoding::tracking(),
+                ..InferenceOptions::default()
+            },
             training: TrainingSettings::tiny(),
         }
     }
@@ -280,6 +319,12 @@ impl Config {
         let t = &self.training;
         if self.tps_grid < 2 || self.depth_grid < 4 {
             return bad("tps_grid must be ≥ 2 and depth_grid ≥ 4".into());
+        }
+        if !(self.tps_fit_ridge >= 0.0 && self.tps_fit_ridge.is_finite()) {
+            return bad(format!(
+                "tps_fit_ridge {} must be finite and ≥ 0",
+                self.tps_fit_ridge
+            ));
         }
         if t.heat_sigma.is_nan()
             || t.heat_sigma <= 0.0
@@ -444,8 +489,9 @@ impl GaptDar {
         Ok(())
     }
 
-    /// The training loss: fusion terms, voting terms of both streams against the GT planes, and — projected
-    /// with the GT planes and teacher-forced with GT point and mesh NOCS — `L_GD`, `L_c`, `L_g`.
+    /// The training loss: fusion terms, voting terms of both streams against the GT planes, and `L_GD`, `L_c`,
+    /// `L_g` — projected with the planes and point NOCS that [`TrainingSettings::forcing`] picks (by default those
+    /// inference uses), with GT mesh NOCS as the queries.
     pub fn forward_train(&self, x: &Batch) -> Result<Losses> {
         self.forward_train_t(x, true)
     }
@@ -463,8 +509,10 @@ impl GaptDar {
                 x.gt_planes.len()
             )));
         }
-        let out = self.fusion.forward(x, train)?;
-        let [ce, rce, mesh_mse] = self.fusion.losses(&out, x)?;
+        // The fusion stage sees the pair in its local frame (canonical yaw); the planes stay in task space.
+        let (local, _) = self.fusion.localise(x);
+        let out = self.fusion.forward(&local, train)?;
+        let [ce, rce, mesh_mse] = self.fusion.losses(&out, &local)?;
         let dev = &self.device;
         let pos2 = rows(&x.pos2, b, dev)?;
         let gt_q = rows(&x.gt_mesh_nocs, b, dev)?;
@@ -488,13 +536,23 @@ impl GaptDar {
         )?;
         let lo = vote_losses(&VoteHeads::from_raw(&votes.0)?, &vt_obs)?;
         let lm = vote_losses(&VoteHeads::from_raw(&votes.1)?, &vt_mesh)?;
-        let planes = (
-            planes_tensor(&obs_planes, dev)?,
-            planes_tensor(&mesh_planes, dev)?,
-        );
+        let (planes, nocs_rows) = match self.cfg.training.forcing {
+            Forcing::Teacher => (
+                (
+                    planes_tensor(&obs_planes, dev)?,
+                    planes_tensor(&mesh_planes, dev)?,
+                ),
+                x.gt_nocs2.clone(),
+            ),
+            // docs/gaptdar.md, "Training on the inference planes"
+            Forcing::Inference => (
+                self.predicted_planes(&pos2, &aligned, &votes)?,
+                self.cfg.inference.decoding.tracked_point_nocs(&out)?,
+            ),
+        };
         let gt_pts = rows(&x.gt_mesh_points, b, dev)?;
-        let point_nocs = rows(&x.gt_nocs2, b, dev)?;
-        let point_aligned = apply_fits(&fits, &x.gt_nocs2, b, dev)?;
+        let point_nocs = rows(&nocs_rows, b, dev)?;
+        let point_aligned = apply_fits(&fits, &nocs_rows, b, dev)?;
         let d = self.deform(
             &out.features,
             &pos2,
@@ -565,7 +623,8 @@ impl GaptDar {
     /// One inference step: fusion, predicted planes, deformation.
     pub fn infer(&self, x: &Batch, refine_mesh: bool) -> Result<InferenceOutput> {
         let _span = tracing::info_span!("gaptdar.infer").entered();
-        let out = self.fusion.forward(x, false)?;
+        let (local, _) = self.fusion.localise(x);
+        let out = self.fusion.forward(&local, false)?;
         let b = x.batch_size;
         let dev = &self.device;
         // The fusion stage's decoding options (defaults: the refined logits' argmax, as GarmentTracking's code).

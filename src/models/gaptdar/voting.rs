@@ -3,7 +3,9 @@
 //! [`vote_losses`] supervises them with the targets of [`crate::geom::gt_plane`].
 //!
 //! Decisions (`docs/gaptdar.md`, "Voting"): the heat is a logit and its probability `σ(logit)` is thresholded at
-//! [`HEAT_THRESHOLD`]; the heat loss is binary cross-entropy on the logits; the normal loss is `1 − cos`; the
+//! [`HEAT_THRESHOLD`]; the heat loss is binary cross-entropy on the logits; a plane has no sign, so the normal
+//! loss is the sign-invariant `1 − |cos|` and the aggregation aligns the per-point normals' signs before it
+//! averages them (the sign convention [`crate::geom::plane::orient_up`] only where the basis needs one); the
 //! offset loss is the per-point L1 norm of the offset error, averaged over points.
 //!
 //! ```
@@ -23,7 +25,7 @@ use candle_core::{DType, Device, Tensor};
 
 use super::planes::normalize_rows;
 use crate::geom::gt_plane::heat_targets;
-use crate::geom::plane::Plane;
+use crate::geom::plane::{orient_up, Plane};
 use crate::nn::bins::rows;
 use crate::{Error, Result};
 
@@ -86,12 +88,15 @@ fn unit_points(v: &Tensor) -> Result<Tensor> {
 
 /// Aggregates the votes into one plane per batch element: returns unit normals (B, 3) and pivots (B, 3).
 ///
-/// - normal: the normalised mean of the normalised per-point normals of the points with heat > 0.5 (logit > 0);
-///   when no point passes, the heat-weighted mean of all of them;
+/// - normal: the normalised mean of the sign-aligned, normalised per-point normals of the points with heat > 0.5
+///   (logit > 0); when no point passes, the heat-weighted mean of all of them. Each normal's sign is aligned with
+///   the principal axis of the weighted normals (`Σ w n̂ n̂ᵀ`), so that normals voted with opposite signs (one
+///   plane) reinforce instead of cancelling; the result goes on the upper hemisphere
+///   ([`crate::geom::plane::orient_up`]);
 /// - pivot: `p_k + o_k` of the point `k` with the highest heat (the first on ties).
 ///
 /// Differentiable with respect to the normals, the offsets and the points, and to the heat in the fallback case;
-/// the selection itself (mask, arg-max) is a constant for the gradient.
+/// the selection itself (mask, arg-max, signs) is a constant for the gradient.
 pub fn vote_plane(points: &Tensor, heads: &VoteHeads) -> Result<(Tensor, Tensor)> {
     let (b, n) = heads.check(Some(points))?;
     let dev = points.device();
@@ -125,17 +130,63 @@ pub fn vote_plane(points: &Tensor, heads: &VoteHeads) -> Result<(Tensor, Tensor)
     let fallback = Tensor::from_vec(fallback, (b, n), dev)?.to_dtype(dt)?;
     // w = mask, or σ(logit) where no point passes
     let weights = (mask + (fallback * candle_nn::ops::sigmoid(&heads.heat_logits)?)?)?;
+    let unit = unit_points(&heads.normals)?.contiguous()?;
+    let signs = Tensor::from_vec(
+        aligned_signs(
+            &weights.to_dtype(DType::F64)?.to_vec2()?,
+            &unit.to_dtype(DType::F64)?.to_vec3()?,
+        ),
+        (b, n),
+        dev,
+    )?
+    .to_dtype(dt)?;
     // (B, 1, N) · (B, N, 3) -> (B, 1, 3) -> (B, 3)
-    let summed = weights
-        .unsqueeze(1)?
-        .matmul(&unit_points(&heads.normals)?.contiguous()?)?
-        .squeeze(1)?;
+    let summed = (weights * signs)?.unsqueeze(1)?.matmul(&unit)?.squeeze(1)?;
     let normals = normalize_rows(&summed)?;
+    let up: Vec<f64> = normals
+        .to_dtype(DType::F64)?
+        .to_vec2::<f64>()?
+        .iter()
+        .map(|v| {
+            let v = [v[0], v[1], v[2]];
+            if orient_up(v) == v {
+                1.0
+            } else {
+                -1.0
+            }
+        })
+        .collect();
+    let normals = normals.broadcast_mul(&Tensor::from_vec(up, (b, 1), dev)?.to_dtype(dt)?)?;
     // (B, N, 3) -> (B·N, 3), one row per batch element
     let best = Tensor::from_vec(best, b, dev)?;
     let votes = (points.to_dtype(dt)? + &heads.offsets)?.reshape((b * n, 3))?;
     let pivots = votes.index_select(&best, 0)?;
     Ok((normals, pivots))
+}
+
+/// Per point, the sign (±1) that aligns its unit normal with its batch element's principal axis of the weighted
+/// normals (the eigenvector of `Σ w n̂ n̂ᵀ` with the largest eigenvalue); +1 where the dot product is zero.
+fn aligned_signs(weights: &[Vec<f64>], unit: &[Vec<Vec<f64>>]) -> Vec<f64> {
+    let mut out = Vec::new();
+    for (w, rows) in weights.iter().zip(unit) {
+        let mut m = nalgebra::Matrix3::<f64>::zeros();
+        for (wi, r) in w.iter().zip(rows) {
+            let v = nalgebra::Vector3::new(r[0], r[1], r[2]);
+            m += v * v.transpose() * *wi;
+        }
+        let eig = nalgebra::SymmetricEigen::new(m);
+        let k = eig.eigenvalues.imax();
+        let axis = eig.eigenvectors.column(k);
+        out.extend(rows.iter().map(|r| {
+            let d = r[0] * axis[0] + r[1] * axis[1] + r[2] * axis[2];
+            if d < 0.0 {
+                -1.0
+            } else {
+                1.0
+            }
+        }));
+    }
+    out
 }
 
 /// Targets of the voting heads for one batch (from [`crate::geom::gt_plane`]).
@@ -152,7 +203,7 @@ pub struct VoteTargets {
 /// The three voting loss terms (scalars), to be weighted by the caller.
 #[derive(Debug, Clone)]
 pub struct VoteLosses {
-    /// `mean_i (1 − cos(n_i, u))` over all points.
+    /// `mean_i (1 − |cos(n_i, u)|)` over all points: a plane's normal has no sign.
     pub normal: Tensor,
     /// `mean_i ‖o_i − o*_i‖₁` over all points.
     pub offset: Tensor,
@@ -182,7 +233,7 @@ pub fn vote_losses(heads: &VoteHeads, targets: &VoteTargets) -> Result<VoteLosse
     let cos = unit_points(&heads.normals)?
         .contiguous()?
         .matmul(&u.unsqueeze(2)?)?;
-    let normal = ((1.0 - cos)?.sum_all()? / count)?;
+    let normal = ((1.0 - cos.abs()?)?.sum_all()? / count)?;
     let offset = ((&heads.offsets - targets.offsets.to_dtype(dt)?)?
         .abs()?
         .sum_all()?

@@ -100,14 +100,14 @@ fn garmenttracking_shirt_is_the_tiny_preset() {
 
 #[test]
 fn gaptdar_shirt_meets_its_thresholds() {
-    // Measured: D_nocs 23.15 cm, D_corr 9.49 cm, D_chamf 2.74 cm over 11 frames, voted planes 12.2° from the
-    // GT planes on average (session 8 checkpoint; the one before: 31.65 / 19.57 / 5.09).
+    // Measured: D_nocs 22.15 cm, D_corr 8.49 cm, D_chamf 2.18 cm over 11 frames, voted planes 9.2° from the GT
+    // planes on average (session 8, run G2; the checkpoint before session 8: 31.65 / 19.57 / 5.09). +25 %.
     let s = track("gaptdar-shirt");
-    check_summary("gaptdar-shirt", &s, 28.93, 11.86, 3.42);
+    check_summary("gaptdar-shirt", &s, 27.69, 10.61, 2.73);
     let angle = s.plane_angle_deg.expect("gaptdar reports its plane angle");
     assert!(
-        angle < 15.3,
-        "voted planes {angle}° from the GT planes ≥ 15.3°"
+        angle < 11.5,
+        "voted planes {angle}° from the GT planes ≥ 11.5°"
     );
 }
 

@@ -39,10 +39,29 @@ impl GaptDar {
         // Detached: the voting losses train the heads, not the fused features (docs/gaptdar.md, "Voting").
         let obs_in = Tensor::cat(&[&features.detach(), &centred(pos2, n)?], 2)?;
         let mesh_in = Tensor::cat(&[&centred(aligned, m)?, queries], 2)?;
-        Ok((
+        let (obs, mesh) = (
             self.vote_observed.forward(&obs_in, train)?,
             self.vote_mesh.forward(&mesh_in, train)?,
-        ))
+        );
+        if !self.cfg.vote_svd_prior {
+            return Ok((obs, mesh));
+        }
+        // docs/gaptdar.md, "Votes on the SVD normal": normal channels 0–2 += the stream's SVD normal
+        let with_prior = |raw: Tensor, points: &Tensor| -> Result<Tensor> {
+            let (b, k, _) = raw.dims3()?;
+            let all = to_rows(points)?;
+            let normals = (0..b)
+                .map(|i| Ok(Plane::svd(&all[i * k..(i + 1) * k])?.normal()))
+                .collect::<Result<Vec<[f32; 3]>>>()?
+                .concat();
+            let prior =
+                Tensor::from_vec(normals, (b, 1, 3), &self.device)?.broadcast_as((b, k, 3))?;
+            Ok(Tensor::cat(
+                &[&(raw.narrow(2, 0, 3)? + prior)?, &raw.narrow(2, 3, 4)?],
+                2,
+            )?)
+        };
+        Ok((with_prior(obs, pos2)?, with_prior(mesh, aligned)?))
     }
 
     /// The planes the configured projection gives from the votes (or from the points, for svd / xoz).
@@ -273,7 +292,11 @@ impl GaptDar {
         let wd = warped.detach();
         let sq = splat_bilinear(&wd, fm, &unit, hw, hw)?;
         let grid = Tensor::cat(&[&obs_depth, &so.weight, &sq.sum, &sq.weight], 1)?;
-        let depth_map = self.depth.forward(&grid)?; // (B, 1, H, W), cm
+        let mut depth_map = self.depth.forward(&grid)?; // (B, 1, H, W), cm
+        if self.cfg.depth_residual {
+            // docs/gaptdar.md, "Depth on the observed depth"
+            depth_map = (depth_map + &obs_depth)?;
+        }
         let depth_cm = bilinear_sample(&depth_map, &wd, &unit)?; // (B, M, 1)
         Ok((depth_map, depth_cm))
     }
@@ -325,4 +348,112 @@ pub(super) fn apply_fits(
         .flat_map(|i| fits[i].apply(&points[i * n..(i + 1) * n]))
         .collect();
     rows(&moved, b, dev)
+}
+
+#[cfg(test)]
+mod tests {
+    //! The two residual switches against the plain computation on the same weights.
+    use super::*;
+    use crate::models::gaptdar::Config;
+    use candle_nn::{VarBuilder, VarMap};
+
+    fn model(svd_prior: bool, residual: bool, vm: &VarMap) -> GaptDar {
+        let mut cfg = Config::tiny();
+        cfg.vote_svd_prior = svd_prior;
+        cfg.depth_residual = residual;
+        GaptDar::new(&cfg, VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu)).unwrap()
+    }
+
+    fn cloud(n: usize, tilt: f32, seed: f32) -> Vec<[f32; 3]> {
+        // points on the plane y = tilt·x (+ a little deterministic noise off it)
+        (0..n)
+            .map(|i| {
+                let (x, z) = (
+                    ((i as f32 * 0.37 + seed).sin()) * 0.3,
+                    ((i as f32 * 0.73).cos()) * 0.2,
+                );
+                [x, tilt * x + 0.002 * (i as f32).sin(), z]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn svd_prior_adds_each_streams_svd_normal_to_the_normal_votes_only() {
+        let vm = VarMap::new();
+        let (plain, prior) = (model(false, false, &vm), model(true, false, &vm));
+        let dev = Device::Cpu;
+        let (n, m) = (64, 48);
+        let f = plain.cfg.fusion.feature_dim;
+        let features = Tensor::randn(0f32, 1.0, (1, n, f), &dev).unwrap();
+        let (pts, mesh) = (cloud(n, 0.5, 0.1), cloud(m, -0.2, 0.7));
+        let pos2 = rows(&pts, 1, &dev).unwrap();
+        let aligned = rows(&mesh, 1, &dev).unwrap();
+        let queries = Tensor::rand(0f32, 1.0, (1, m, 3), &dev).unwrap();
+        let a = plain
+            .votes(&features, &pos2, &aligned, &queries, false)
+            .unwrap();
+        let b = prior
+            .votes(&features, &pos2, &aligned, &queries, false)
+            .unwrap();
+        for ((va, vb), p) in [(&a.0, &b.0, &pts), (&a.1, &b.1, &mesh)].map(|(x, y, p)| ((x, y), p))
+        {
+            let u = Plane::svd(p).unwrap().normal();
+            let d: Vec<Vec<Vec<f32>>> = (vb - va).unwrap().to_vec3().unwrap();
+            for row in &d[0] {
+                for k in 0..3 {
+                    assert!((row[k] - u[k]).abs() < 1e-5, "{row:?} vs {u:?}");
+                }
+                assert!(row[3..].iter().all(|x| x.abs() < 1e-6), "{row:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn depth_residual_adds_the_splatted_observed_depth() {
+        let vm = VarMap::new();
+        let (plain, residual) = (model(false, false, &vm), model(false, true, &vm));
+        let dev = Device::Cpu;
+        let (n, m) = (80, 30);
+        // observed (a, b, d) in metres and their normalised (a, b); warped queries and their features
+        let sw = Tensor::rand(-0.5f32, 0.5, (1, n, 3), &dev).unwrap();
+        let sw2 = (sw.narrow(2, 0, 2).unwrap() * 1.5).unwrap();
+        let warped = Tensor::rand(-0.9f32, 0.9, (1, m, 2), &dev).unwrap();
+        let c = plain.cfg.pointnet2d[1];
+        let fm = Tensor::randn(0f32, 1.0, (1, m, c), &dev).unwrap();
+        let (map_a, _) = plain.depth_map(&sw, &sw2, &warped, &fm).unwrap();
+        let (map_b, _) = residual.depth_map(&sw, &sw2, &warped, &fm).unwrap();
+        let hw = plain.cfg.depth_grid;
+        let vals = Tensor::cat(
+            &[
+                (sw.narrow(2, 2, 1).unwrap() * 100.0).unwrap(),
+                Tensor::ones((1, n, 1), DType::F32, &dev).unwrap(),
+            ],
+            2,
+        )
+        .unwrap();
+        let (mean, _) = splat_bilinear(&sw2, &vals, &GridBox::unit(), hw, hw)
+            .unwrap()
+            .mean(1e-3)
+            .unwrap();
+        let want = mean.narrow(1, 0, 1).unwrap();
+        let diff = ((map_b - map_a).unwrap() - &want)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(diff < 1e-4, "{diff}");
+        // and the observed depth is not zero (the comparison is not vacuous)
+        assert!(
+            want.abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+                > 1.0
+        );
+    }
 }

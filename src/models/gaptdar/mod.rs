@@ -13,20 +13,20 @@
 //!   observed plane, a conv2d regressor to the depth map, bilinear read-out per query, `L_c` (eq. 5), `L_g`
 //!   (eq. 6); output `q + a·e₁ + b·e₂ + d·u` per query (the "mesh Task").
 //!
-//! The parts: [`blocks`] (the learned blocks), [`planes`] and [`voting`] (§4.2 on tensors), [`deform`] (§4.2–4.4
-//! of a forward pass). The ground-truth planes the voting heads learn from are training targets, built by
+//! The parts: [`config`] (architecture, inference options, training settings, presets), [`blocks`] (the learned
+//! blocks), [`planes`] and [`voting`] (§4.2 on tensors), [`deform`] (§4.2–4.4 of a forward pass). The ground-truth planes the voting heads learn from are training targets, built by
 //! `train::targets` into [`PairBatch::gt_planes`], never here.
 //!
 //! Decisions where the paper is silent are in `docs/gaptdar.md`; each has a one-line comment here.
 
 pub mod blocks;
+pub mod config;
 pub mod deform;
 pub mod planes;
 pub mod voting;
 
 use candle_core::{Device, Tensor};
 use candle_nn::VarBuilder;
-use serde::{Deserialize, Serialize};
 
 use crate::contracts::{
     tracked_queries, Observation, PairBatch, PairSizes, PlaneSearch, PlaneView, PoseTracker,
@@ -34,326 +34,19 @@ use crate::contracts::{
 };
 use crate::geom::plane::Plane;
 use crate::geom::tps::Tps;
-use crate::hub::ModelConfig;
-use crate::models::fusion::{check_batch, Batch, FusionConfig, FusionStage, NocsDecoding};
+use crate::models::fusion::{check_batch, Batch, FusionStage};
 use crate::nn::bins::{rows, to_rows};
 use crate::nn::grid2d::{depth_log_l1, sobel_gradient_loss, splat_bilinear, GridBox};
 use crate::nn::point::{MlpOrder, SharedMlp};
 use crate::{Error, Result};
 use blocks::{DepthNet, PlainMlp, VoteNet};
+pub use config::{
+    Config, Deformation, Forcing, InferenceOptions, LossWeights, Projection, TrainingSettings,
+    MODEL_NAME,
+};
 use deform::apply_fits;
 use planes::{plane_of, planes_tensor, BatchPlanes};
 use voting::{vote_losses, vote_targets, VoteHeads};
-
-/// The model name stored in `config.json`.
-pub const MODEL_NAME: &str = "gaptdar";
-
-/// How the projection planes are found (paper Table 2).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Projection {
-    /// §4.2: learned per-point votes.
-    Voting,
-    /// Normal = the smallest singular vector of the stream's points, pivot = their centroid.
-    Svd,
-    /// Normal = world Y, pivot = the centroid.
-    Xoz,
-}
-
-/// How the queries reach task space (paper Fig. 4).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Deformation {
-    /// §4.3–4.4: TPS in the plane, then depth along the normal.
-    Tps2d,
-    /// Regress the queries' task-space positions directly from the same features (no plane).
-    Direct3d,
-}
-
-/// Weights of the loss terms.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct LossWeights {
-    /// Stage-1 bin cross-entropy.
-    pub nocs_ce: f64,
-    /// Refined bin cross-entropy.
-    pub refined_ce: f64,
-    /// Refined mesh NOCS MSE.
-    pub mesh_nocs: f64,
-    /// Voting normal loss (both streams).
-    pub vote_normal: f64,
-    /// Voting offset loss (both streams).
-    pub vote_offset: f64,
-    /// Voting heat loss (both streams).
-    pub vote_heat: f64,
-    /// `L_GD` (or the direct3d position loss).
-    pub deformation: f64,
-    /// λ_c of eq. (7).
-    pub depth_consistency: f64,
-    /// λ_g of eq. (7).
-    pub depth_gradient: f64,
-}
-
-/// How a GaPT-DAR checkpoint tracks (inference options; `config.json`'s `"inference"`): the fusion stage's
-/// decoding and the ablation switches of Table 2 and Fig. 4, which one checkpoint serves.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-pub struct InferenceOptions {
-    /// How the point-NOCS logits are decoded.
-    #[serde(flatten)]
-    pub decoding: NocsDecoding,
-    /// How the projection planes are found.
-    #[serde(default = "voting")]
-    pub projection: Projection,
-    /// How the queries reach task space.
-    #[serde(default = "tps2d")]
-    pub deformation: Deformation,
-}
-
-fn voting() -> Projection {
-    Projection::Voting
-}
-
-fn teacher() -> Forcing {
-    Forcing::Teacher
-}
-
-fn tps2d() -> Deformation {
-    Deformation::Tps2d
-}
-
-impl Default for InferenceOptions {
-    /// The paper's model: voting planes, TPS in 2D; the released decoding.
-    fn default() -> Self {
-        InferenceOptions {
-            decoding: NocsDecoding::default(),
-            projection: voting(),
-            deformation: tps2d(),
-        }
-    }
-}
-
-fn yes() -> bool {
-    true
-}
-
-/// What the deformation stage is trained on ([`TrainingSettings::forcing`]).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Forcing {
-    /// Teacher forcing: the GT planes and the GT point NOCS (how the checkpoints before session 8 were trained).
-    Teacher,
-    /// What inference gives it: the planes of the configured projection (the voted ones, detached) and the
-    /// fusion stage's own decoded point NOCS, so that the TPS and depth heads learn on the inputs they track with
-    /// (docs/gaptdar.md, "Training on the inference planes").
-    #[default]
-    Inference,
-}
-
-/// How GaPT-DAR trains (`training.json`): loss weights, the voting targets' σ, the GT plane search.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct TrainingSettings {
-    /// σ of the heat targets, metres.
-    pub heat_sigma: f32,
-    /// Train the direct3d head alongside tps2d (on detached features), so one checkpoint serves both arms of
-    /// the deformation ablation. Absent: on (how every checkpoint so far was trained).
-    #[serde(default = "yes")]
-    pub aux_direct_head: bool,
-    /// What the deformation stage sees in training. Absent: teacher forcing (how every checkpoint before this
-    /// field was trained).
-    #[serde(default = "teacher")]
-    pub forcing: Forcing,
-    /// GT plane search: candidate normals.
-    pub gt_plane_candidates: usize,
-    /// GT plane search: raster resolution.
-    pub gt_plane_resolution: usize,
-    /// Weights of the loss terms.
-    pub loss_weights: LossWeights,
-}
-
-impl TrainingSettings {
-    /// The paper preset's settings (1024 candidate normals on a 128² raster).
-    pub fn paper() -> Self {
-        TrainingSettings {
-            heat_sigma: 0.05,
-            aux_direct_head: true,
-            forcing: Forcing::Inference,
-            gt_plane_candidates: 1024,
-            gt_plane_resolution: 128,
-            loss_weights: LossWeights::default_weights(),
-        }
-    }
-
-    /// The CPU preset's: 256 directions (≈ 9° apart) on a 64² raster, ≈ 40 ms per mesh, cached per frame.
-    pub fn tiny() -> Self {
-        TrainingSettings {
-            gt_plane_candidates: 256,
-            gt_plane_resolution: 64,
-            ..TrainingSettings::paper()
-        }
-    }
-}
-
-impl Default for TrainingSettings {
-    fn default() -> Self {
-        TrainingSettings::paper()
-    }
-}
-
-/// Configuration: the architecture (the fusion-stage fields flattened into it), mirroring `config.json`; the
-/// inference options under `"inference"`; the training settings, which `config.json` never holds
-/// (`training.json`; [`crate::hub::ModelConfig`]).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Config {
-    /// Always `"gaptdar"`.
-    pub model: String,
-    /// §4.1, GarmentTracking's stages 1–2.
-    #[serde(flatten)]
-    pub fusion: FusionConfig,
-    /// Hidden widths of the voting MLPs (three layers: input → h1 → h2 → 7).
-    pub vote_hidden: [usize; 2],
-    /// Widths of the 2D PointNets over `(a, b, NOCS)`.
-    pub pointnet2d: [usize; 2],
-    /// TPS control grid edge g (g² control points).
-    pub tps_grid: usize,
-    /// θ = the least-squares affine map between the planes given by the observed points' NOCS, plus the
-    /// regressor's residual (docs/gaptdar.md, "TPS initialisation"); off: the regressor alone, as printed.
-    #[serde(default)]
-    pub tps_affine_init: bool,
-    /// Not in the paper: with the affine start on, θ starts at the least-squares TPS fit to the same
-    /// correspondences, pulled towards the affine map by a ridge of this weight (× N / g²); 0 = the affine map
-    /// alone (how checkpoints before this field were built; docs/gaptdar.md, "TPS initialisation").
-    #[serde(default)]
-    pub tps_fit_ridge: f32,
-    /// The correlation layer pools the mesh stream where θ's start puts it in the observed plane, so that one
-    /// grid cell holds the same garment part in both streams; off: at the mesh plane's own coordinates, as printed
-    /// (and as checkpoints before this field were built; docs/gaptdar.md, "Correlation after alignment").
-    #[serde(default)]
-    pub correlate_aligned: bool,
-    /// Hidden widths of the θ regressor.
-    pub regressor_hidden: [usize; 2],
-    /// Depth map edge (H = W).
-    pub depth_grid: usize,
-    /// Channels of the depth regressor's hidden convolutions.
-    pub depth_channels: usize,
-    /// Inference options.
-    #[serde(default)]
-    pub inference: InferenceOptions,
-    /// Training settings (`training.json`, not `config.json`).
-    #[serde(default, skip_serializing)]
-    pub training: TrainingSettings,
-}
-
-impl ModelConfig for Config {
-    const MODEL: &'static str = MODEL_NAME;
-    const LEGACY_INFERENCE_KEYS: &'static [&'static str] = &[
-        "soft_decode_window",
-        "tracked_nocs_head",
-        "report_decode_window",
-        "projection",
-        "deformation",
-    ];
-    const LEGACY_TRAINING_KEYS: &'static [&'static str] = &[
-        "heat_sigma",
-        "aux_direct_head",
-        "gt_plane_candidates",
-        "gt_plane_resolution",
-        "loss_weights",
-    ];
-    fn training_json(&self) -> Result<serde_json::Value> {
-        Ok(serde_json::to_value(&self.training)?)
-    }
-}
-
-impl Config {
-    /// The paper's sizes on GarmentTracking's released fusion stage.
-    pub fn paper() -> Self {
-        Config {
-            model: MODEL_NAME.into(),
-            fusion: FusionConfig::paper(),
-            vote_hidden: [256, 256],
-            pointnet2d: [128, 256],
-            tps_grid: 6,
-            tps_affine_init: true,
-            tps_fit_ridge: 0.1,
-            correlate_aligned: true,
-            regressor_hidden: [512, 256],
-            depth_grid: 64,
-            depth_channels: 64,
-            inference: InferenceOptions::default(),
-            training: TrainingSettings::paper(),
-        }
-    }
-
-    /// The CPU preset on [`FusionConfig::tiny`] with [`NocsDecoding::tracking`]: the same fusion stage and decoding
-    /// as GarmentTracking's `tiny()` (its run T1), so the two cannot drift apart.
-    pub fn tiny() -> Self {
-        Config {
-            model: MODEL_NAME.into(),
-            fusion: FusionConfig::tiny(),
-            vote_hidden: [64, 64],
-            pointnet2d: [32, 32],
-            tps_grid: 5,
-            tps_affine_init: true,
-            tps_fit_ridge: 0.1,
-            correlate_aligned: true,
-            regressor_hidden: [128, 64],
-            depth_grid: 32,
-            depth_channels: 16,
-            inference: InferenceOptions {
-                decoding: NocsDecoding::tracking(),
-                ..InferenceOptions::default()
-            },
-            training: TrainingSettings::tiny(),
-        }
-    }
-
-    fn check(&self) -> Result<()> {
-        let bad = |m: String| Err(Error::Config(format!("gaptdar config: {m}")));
-        if self.model != MODEL_NAME {
-            return bad(format!("model is {:?}", self.model));
-        }
-        self.fusion.check(MODEL_NAME)?;
-        self.inference
-            .decoding
-            .check(MODEL_NAME, self.fusion.nocs_bins)?;
-        let t = &self.training;
-        if self.tps_grid < 2 || self.depth_grid < 4 {
-            return bad("tps_grid must be ≥ 2 and depth_grid ≥ 4".into());
-        }
-        if !(self.tps_fit_ridge >= 0.0 && self.tps_fit_ridge.is_finite()) {
-            return bad(format!(
-                "tps_fit_ridge {} must be finite and ≥ 0",
-                self.tps_fit_ridge
-            ));
-        }
-        if t.heat_sigma.is_nan()
-            || t.heat_sigma <= 0.0
-            || t.gt_plane_candidates == 0
-            || t.gt_plane_resolution < 4
-        {
-            return bad("heat_sigma, GT plane candidates and resolution must be positive".into());
-        }
-        Ok(())
-    }
-}
-
-impl LossWeights {
-    /// GarmentTracking's weights for its terms; metre-valued terms ×10 so that each starts near CE/10
-    /// (docs/gaptdar.md, "Loss weights").
-    pub fn default_weights() -> Self {
-        LossWeights {
-            nocs_ce: 1.0,
-            refined_ce: 1.0,
-            mesh_nocs: 10.0,
-            vote_normal: 1.0,
-            vote_offset: 10.0,
-            vote_heat: 1.0,
-            deformation: 10.0,
-            depth_consistency: 1.0,
-            depth_gradient: 1.0,
-        }
-    }
-}
 
 // ---------------------------------------------------------------------------------------------------------------
 // The model

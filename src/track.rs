@@ -502,14 +502,12 @@ pub fn track_video(
         if let Some(s) = &pred.surface {
             record.surface_chamf = Some(surface_chamfer(&s.verts, &s.faces, &frame.mesh, fseed)?);
         }
-        let gt_plane_normal = pred
-            .plane_view
-            .as_ref()
-            .map(|_| frame_gt_plane(&frame))
-            .transpose()?;
-        if let (Some(view), Some(gt)) = (&pred.plane_view, gt_plane_normal) {
+        let mut gt_plane_normal = None;
+        if let Some(view) = &pred.plane_view {
+            let gt = frame_gt_plane(&frame)?;
             record.plane_angle_deg = Some(plane_angle_deg(view.normal, gt));
             record.queries_outside = Some(view.queries_outside);
+            gt_plane_normal = Some(gt);
         }
         records.push(record);
         out.push(TrackedFrame {

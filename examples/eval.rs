@@ -28,7 +28,10 @@ use serde_json::{json, Value};
 use std::path::PathBuf;
 
 #[derive(Parser)]
-#[command(about = "Evaluate gaptdar trackers on VR-Folding-layout test splits")]
+#[command(
+    about = "Evaluate gaptdar trackers on VR-Folding-layout test splits",
+    allow_negative_numbers = true
+)]
 struct Args {
     /// Skip GarmentNets' surface reconstruction (marching cubes each frame) and its Chamfer column.
     #[arg(long)]
@@ -65,7 +68,7 @@ struct Args {
     #[arg(long, default_value_t = 2000)]
     seed: u64,
     /// First-frame noise levels (GaPT-DAR Table 3), comma-separated.
-    #[arg(long, value_delimiter = ',', default_value = "0")]
+    #[arg(long, value_delimiter = ',', default_value = "0", value_parser = clap::value_parser!(u32).range(0..=3))]
     noise: Vec<u32>,
     /// Frame-keep ratios, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "1")]

@@ -2,7 +2,7 @@
 //!
 //! ```text
 //! cargo run --release --example generate -- --category shirt --task folding --videos 4 --frames 40 \
-//!     --seed 0 --out data/shirt-folding.zarr [--garment-mesh FILE.obj --up y] [--preview DIR]
+//!     --seed 0 --out data/shirt-folding.zarr [--garment-mesh FILE.obj --up y] [--preview DIR] [--depth-png DIR]
 //! ```
 //! Videos are simulated in parallel (rayon); frames are written from one thread.
 
@@ -22,7 +22,10 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 
 #[derive(Parser, Debug)]
-#[command(about = "Generate VR-Folding-like synthetic garment videos")]
+#[command(
+    about = "Generate VR-Folding-like synthetic garment videos",
+    allow_negative_numbers = true
+)]
 struct Args {
     /// Garment category (dataset names Tshirt, Trousers, … also accepted).
     #[arg(long, ignore_case = true)]
@@ -58,6 +61,10 @@ struct Args {
     /// Write PNG contact sheets of each video here.
     #[arg(long)]
     preview: Option<PathBuf>,
+    /// Also write each video as a depth folder (`<DIR>/<video id>/`: 16-bit depth, colour and mask PNGs per frame
+    /// and camera, first-frame NOCS, cameras.json), the input of `examples/stream.rs`.
+    #[arg(long)]
+    depth_png: Option<PathBuf>,
     /// Camera image width and height.
     #[arg(long, default_value_t = 320)]
     width: usize,
@@ -178,6 +185,11 @@ fn try_main() -> Result<()> {
     if let Some(dir) = &args.preview {
         std::fs::create_dir_all(dir)?;
     }
+    // Written into a hidden sibling and renamed at the end: a failed run leaves no half folder.
+    let depth_out = match &args.depth_png {
+        Some(dir) => Some(gaptdar::output::OutDir::create(dir, true)?),
+        None => None,
+    };
     let bar = ProgressBar::new(args.videos as u64 * args.frames as u64);
     bar.set_style(ProgressStyle::with_template(
         "{bar:40} {pos}/{len} frames {elapsed_precise} eta {eta}",
@@ -255,10 +267,23 @@ fn try_main() -> Result<()> {
             if let Some(w) = writer.as_mut() {
                 synth::output::write_video(w, video)?;
             }
+            if let Some(d) = &depth_out {
+                let dir = d.path().join(format!("{:06}", video.video));
+                synth::output::write_depth_folder(&dir, &cfg, video)?;
+            }
         }
     }
     if let Some(w) = writer {
         w.finish()?;
+    }
+    if let Some(d) = depth_out {
+        let target = d.target().to_path_buf();
+        d.commit()?;
+        println!(
+            "wrote depth folders to {}/<video id>/ (track one: cargo run --release --example stream -- --dir {}/000000)",
+            target.display(),
+            target.display()
+        );
     }
     bar.finish();
     let secs = start.elapsed().as_secs_f64();

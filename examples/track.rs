@@ -22,7 +22,10 @@ use gaptdar::viz;
 use std::path::{Path, PathBuf};
 
 #[derive(Parser)]
-#[command(about = "Track a garment video with a gaptdar checkpoint")]
+#[command(
+    about = "Track a garment video with a gaptdar checkpoint",
+    allow_negative_numbers = true
+)]
 struct Args {
     /// Model (nn-propagation: the non-learned baseline, no checkpoint).
     #[arg(long, default_value = "garmenttracking")]
@@ -43,7 +46,7 @@ struct Args {
     #[arg(long)]
     video: Option<String>,
     /// First-frame noise level 0–3 (GaPT-DAR Table 3).
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u32).range(0..=3))]
     noise: u32,
     /// Fraction of frames kept (1, 1/2, 1/4, …).
     #[arg(long, default_value_t = 1.0)]

@@ -30,7 +30,8 @@ use std::path::{Path, PathBuf};
 
 #[derive(Parser)]
 #[command(
-    about = "Train a gaptdar model and write a checkpoint folder (config.json, model.safetensors, README.md)"
+    about = "Train a gaptdar model and write a checkpoint folder (config.json, model.safetensors, README.md)",
+    allow_negative_numbers = true
 )]
 struct Args {
     /// Model to train.

@@ -160,7 +160,7 @@ pub struct TrackRun {
     pub gt: GtCorrespondence,
     /// The initial frame.
     pub first: SampledFrame,
-    /// Every step after the initial frame.
+    /// The steps after the initial frame that were kept (all of them, for [`track_video`]).
     pub frames: Vec<TrackedFrame>,
     /// Every step's metrics.
     pub records: Vec<FrameRecord>,
@@ -437,12 +437,25 @@ pub fn initial_frame(ds: &Dataset, video: &Video, opts: &TrackOptions) -> Result
     })
 }
 
-/// Tracks one video with `tracker`.
+/// Tracks one video with `tracker`, keeping every frame.
 pub fn track_video(
     ds: &Dataset,
     video: &Video,
     tracker: &mut dyn PoseTracker,
     opts: &TrackOptions,
+) -> Result<TrackRun> {
+    track_video_each(ds, video, tracker, opts, |_, _| true)
+}
+
+/// Tracks one video with `tracker`, handing each step's frame and metrics to `keep` as they come; the run keeps
+/// the frames for which it returns `true` (every record is kept). A long video tracked with `|_, _| false` holds
+/// no frame data, so its memory stays flat (the soak benchmark, `examples/bench_soak.rs`).
+pub fn track_video_each(
+    ds: &Dataset,
+    video: &Video,
+    tracker: &mut dyn PoseTracker,
+    opts: &TrackOptions,
+    mut keep: impl FnMut(&TrackedFrame, &FrameRecord) -> bool,
 ) -> Result<TrackRun> {
     opts.validate()?;
     let frames = tracked_frames(ds, video, opts)?;
@@ -509,15 +522,18 @@ pub fn track_video(
             record.queries_outside = Some(view.queries_outside);
             gt_plane_normal = Some(gt);
         }
-        records.push(record);
-        out.push(TrackedFrame {
+        let frame = TrackedFrame {
             input: cur,
             prediction: pred,
             mesh_nocs: tracked_nocs,
             gt_mesh_points,
             seconds,
             gt_plane_normal,
-        });
+        };
+        if keep(&frame, &record) {
+            out.push(frame);
+        }
+        records.push(record);
     }
     Ok(TrackRun {
         model,

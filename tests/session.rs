@@ -114,3 +114,117 @@ fn depth_images_back_project_onto_the_surface_the_camera_saw() {
     let bad = Pinhole { fx: 0.0, ..k };
     assert!(depth_to_points(&gb.depth, gb.width, gb.height, &bad, None, None).is_err());
 }
+
+/// A generated depth folder (`generate --depth-png`) reads back as the clouds its cameras saw: millimetre depth
+/// within 1 mm of the exact back-projection, first-frame NOCS within 16-bit precision, and a session tracks it.
+#[test]
+fn a_depth_folder_reads_back_what_its_cameras_saw_and_streams() {
+    use gaptdar::data::depth_folder::{image_path, DepthFolder};
+    use gaptdar::models::NearestNeighborTracker;
+    let dir = tempfile::tempdir().unwrap();
+    let mut g = gaptdar::synth::GenConfig::new(Category::Shirt, Task::Folding);
+    g.frames = 4;
+    g.seed = 12;
+    g.camera.width = 96;
+    g.camera.height = 72;
+    let video = gaptdar::synth::generate_video(&g, 0, None).unwrap();
+    let root = dir.path().join("000000");
+    gaptdar::synth::output::write_depth_folder(&root, &g, &video).unwrap();
+    let folder = DepthFolder::open(&root).unwrap();
+    assert_eq!(folder.len(), 4);
+    assert_eq!(folder.meta().cameras.len(), 4);
+    let first = folder.read_frame(0).unwrap();
+    let nocs = first.nocs.as_ref().expect("first-frame NOCS");
+    assert_eq!(nocs.len(), first.points.len());
+    // The exact points: every garment pixel of each camera, back-projected from the unquantised depth.
+    let mut exact = Vec::new();
+    let mut exact_nocs = Vec::new();
+    for (k, cam) in video.cameras.iter().enumerate() {
+        let view = gaptdar::synth::render_view(
+            &g,
+            cam,
+            &video.garment,
+            &video.frames[0].sim.verts,
+            video.colour_jitter,
+        )
+        .unwrap();
+        let mask: Vec<bool> = view.cls.iter().map(|&c| c == 0).collect();
+        let c = &folder.meta().cameras[k];
+        exact.extend(
+            depth_to_points(
+                &view.depth,
+                view.width,
+                view.height,
+                &c.intrinsics,
+                Some(&mask),
+                Some(&c.pose),
+            )
+            .unwrap(),
+        );
+        exact_nocs.extend(
+            (0..mask.len())
+                .filter(|&p| mask[p] && view.depth[p] > 0.0)
+                .map(|p| view.nocs[p]),
+        );
+    }
+    assert!(
+        first.points.len() > 1000,
+        "{} garment pixels",
+        first.points.len()
+    );
+    assert_eq!(first.points.len(), exact.len());
+    for (p, q) in first.points.iter().zip(&exact) {
+        assert!(gaptdar::geom::dist(*p, *q) < 1e-3, "{p:?} vs {q:?}");
+    }
+    for (n, m) in nocs.iter().zip(&exact_nocs) {
+        assert!((0..3).all(|j| (n[j] - m[j]).abs() < 2e-5));
+    }
+    assert!(
+        folder.read_frame(1).unwrap().nocs.is_none(),
+        "NOCS only for the first frame"
+    );
+    // A session streams it.
+    let mut session = TrackingSession::start(
+        NearestNeighborTracker,
+        first.points.clone(),
+        first.rgb.clone(),
+        nocs.clone(),
+        vec![[0.5; 3]; 10],
+    )
+    .unwrap();
+    for i in 1..folder.len() {
+        let f = folder.read_frame(i).unwrap();
+        let step = session.update(f.points, f.rgb).unwrap();
+        assert!(step
+            .prediction
+            .mesh_points
+            .iter()
+            .flatten()
+            .all(|x| x.is_finite()));
+    }
+    // Damaged folders: typed errors naming the file.
+    std::fs::write(image_path(&root, "depth", 2, 1), b"not a png").unwrap();
+    let e = folder.read_frame(2).unwrap_err().to_string();
+    assert!(e.contains("frame_0002_cam1.png"), "{e}");
+    image::GrayImage::new(96, 72)
+        .save(image_path(&root, "depth", 3, 0))
+        .unwrap();
+    let e = folder.read_frame(3).unwrap_err().to_string();
+    assert!(e.contains("16-bit"), "{e}");
+    assert!(folder.read_frame(4).is_err());
+    let meta = std::fs::read_to_string(root.join("cameras.json")).unwrap();
+    std::fs::write(
+        root.join("cameras.json"),
+        meta.replace("\"fx\": ", "\"fx\": -"),
+    )
+    .unwrap();
+    assert!(matches!(
+        DepthFolder::open(&root),
+        Err(gaptdar::Error::InvalidInput(_))
+    ));
+    std::fs::remove_file(root.join("cameras.json")).unwrap();
+    assert!(matches!(
+        DepthFolder::open(&root),
+        Err(gaptdar::Error::Io { .. })
+    ));
+}

@@ -189,3 +189,76 @@ fn bad_meshes_get_typed_errors_naming_the_cause() {
         "up axis"
     ));
 }
+
+/// PLY files whose header lies about the body: each is refused with the element instance where the lie shows,
+/// never read as a shifted mesh. ASCII PLY has one element instance per line, so a wrong count shows at the
+/// first line of the wrong length.
+#[test]
+fn lying_ply_headers_are_refused_where_the_lie_shows() {
+    let dir = tempfile::tempdir().unwrap();
+    let head = |nv: u64, nf: u64| {
+        format!(
+            "ply\nformat ascii 1.0\nelement vertex {nv}\nproperty float x\nproperty float y\nproperty float z\n\
+             element face {nf}\nproperty list uchar int vertex_indices\nend_header\n"
+        )
+    };
+    let body = "0 0 0\n1 0 0\n0 1 0\n1 1 0\n3 0 1 2\n3 1 3 2\n";
+    let cases = [
+        // (header vertex count, face count, body, what the error must say)
+        (5, 2, body.to_string(), "vertex 4 has 1 value(s) more"),
+        (3, 2, body.to_string(), "face 0 has 1 corner(s)"),
+        (4, 3, body.to_string(), "face 2 missing"),
+        (4, 1, body.to_string(), "data after its last element"),
+        (
+            10u64.pow(12),
+            2,
+            body.to_string(),
+            "vertex 4 has 1 value(s) more",
+        ),
+        (
+            4,
+            2,
+            body.replace("3 1 3 2", "3 1 3.5 2"),
+            "face 1 has a bad number '3.5'",
+        ),
+        (
+            4,
+            2,
+            body.replace("3 1 3 2", "3 1 3"),
+            "face 1 has fewer values",
+        ),
+        (
+            4,
+            2,
+            body.replace("3 1 3 2", "3 1 9 2"),
+            "face index 9 out of range: the file has 4 vertices",
+        ),
+    ];
+    for (k, (nv, nf, body, needle)) in cases.into_iter().enumerate() {
+        let path = dir.path().join(format!("lie{k}.ply"));
+        std::fs::write(&path, head(nv, nf) + &body).unwrap();
+        let e = geom::load_mesh(&path).unwrap_err();
+        assert!(
+            is_invalid(&e, needle) && e.to_string().contains(&format!("lie{k}.ply")),
+            "case {k}: {e}"
+        );
+    }
+    // The honest header reads.
+    let ok = dir.path().join("ok.ply");
+    std::fs::write(&ok, head(4, 2) + body).unwrap();
+    let m = geom::load_mesh(&ok).unwrap();
+    assert_eq!((m.verts.len(), m.faces.len()), (4, 2));
+    // Binary: a count larger than the body.
+    let bin = dir.path().join("short.ply");
+    let mut f = std::fs::File::create(&bin).unwrap();
+    write!(f, "ply\nformat binary_little_endian 1.0\nelement vertex 1000000\nproperty float x\nproperty float y\nproperty float z\nend_header\n").unwrap();
+    f.write_all(&[0u8; 36]).unwrap();
+    drop(f);
+    let e = geom::load_mesh(&bin).unwrap_err();
+    assert!(is_invalid(&e, "vertex 3 missing"), "{e}");
+    // A NaN vertex names the file.
+    let nan = dir.path().join("nan.obj");
+    std::fs::write(&nan, "v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n").unwrap();
+    let e = geom::load_mesh(&nan).unwrap_err();
+    assert!(e.to_string().contains("nan.obj"), "{e}");
+}

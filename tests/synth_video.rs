@@ -6,7 +6,7 @@ use gaptdar::data::{Category, Task};
 use gaptdar::geom;
 use gaptdar::synth::garment::{canonical_box, MeshOptions};
 use gaptdar::synth::script::covered_area;
-use gaptdar::synth::{generate_video, output, GenConfig, SynthVideo};
+use gaptdar::synth::{generate_chained_video, generate_video, output, GenConfig, SynthVideo};
 use rayon::prelude::*;
 
 fn cfg(cat: Category, task: Task, seed: u64, frames: usize) -> GenConfig {
@@ -190,4 +190,50 @@ fn output_reads_back_through_the_vrfolding_reader_byte_identically_per_seed() {
             );
         }
     }
+}
+
+#[test]
+fn chained_scripts_record_every_segment_and_one_segment_is_the_plain_video() {
+    let c = cfg(Category::Shirt, Task::Folding, 5, 6);
+    // A chain of one task is the plain video of that task, bit for bit.
+    for task in [Task::Folding, Task::Flattening] {
+        let mut ct = c.clone();
+        ct.task = task;
+        let plain = generate_video(&ct, 1, None).unwrap();
+        let chained = generate_chained_video(&c, 1, None, &[task]).unwrap();
+        assert_eq!(plain.frames, chained.frames, "{task:?}");
+    }
+    let tasks = [Task::Folding, Task::Flattening, Task::Folding];
+    let a = generate_chained_video(&c, 0, None, &tasks).unwrap();
+    let b = generate_chained_video(&c, 0, None, &tasks).unwrap();
+    assert_eq!(a.frames.len(), 18);
+    assert_eq!(a.frames, b.frames, "same seed, same chained video");
+    // The first segment simulates the folding video (the cameras differ: they frame the whole chain); the
+    // chain goes on from where it ended (no jump).
+    let fold = generate_video(&c, 0, None).unwrap();
+    for (x, y) in a.frames[..6].iter().zip(&fold.frames) {
+        assert_eq!(x.sim, y.sim);
+    }
+    let step = |i: usize| {
+        let (p, q) = (&a.frames[i - 1].sim.verts, &a.frames[i].sim.verts);
+        p.iter()
+            .zip(q)
+            .map(|(x, y)| geom::dist(*x, *y))
+            .fold(0.0f32, f32::max)
+    };
+    let max_inside = (1..6).map(step).fold(0.0f32, f32::max);
+    assert!(
+        step(6) <= 2.0 * max_inside + 0.05,
+        "a jump at the segment boundary: {} vs {max_inside} inside",
+        step(6)
+    );
+    for f in &a.frames {
+        assert!(f.sim.verts.iter().flatten().all(|x| x.is_finite()));
+        assert!(!f.cloud.points.is_empty());
+    }
+    // Empty or oversized chains are typed errors.
+    assert!(generate_chained_video(&c, 0, None, &[]).is_err());
+    let mut big = c.clone();
+    big.frames = 60_000;
+    assert!(generate_chained_video(&big, 0, None, &tasks[..2]).is_err());
 }

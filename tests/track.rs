@@ -105,6 +105,29 @@ fn visits_grip_interval_frames_and_carries_predictions() {
     let mut rec2 = Recorder::default();
     let run2 = track_video(&ds, &ds.videos()[0], &mut rec2, &o).unwrap();
     assert_eq!(run.records, run2.records);
+    // Streaming: every frame is shown to the callback with its record, in order; only the kept ones stay.
+    let mut shown = Vec::new();
+    let mut rec3 = Recorder::default();
+    let run3 = track_video_each(&ds, &ds.videos()[0], &mut rec3, &o, |frame, record| {
+        shown.push((frame.clone(), record.clone()));
+        record.key.ends_with("15")
+    })
+    .unwrap();
+    assert_eq!(run3.records, run.records);
+    assert_eq!(shown.len(), 2);
+    // Frames compare but for the step's wall time.
+    let same = |a: &TrackedFrame, b: &TrackedFrame| {
+        a.input == b.input
+            && a.prediction == b.prediction
+            && a.mesh_nocs == b.mesh_nocs
+            && a.gt_mesh_points == b.gt_mesh_points
+    };
+    for (k, (frame, record)) in shown.iter().enumerate() {
+        assert!(same(frame, &run.frames[k]), "frame {k} differs");
+        assert!(record == &run.records[k], "record {k} differs");
+    }
+    assert_eq!(run3.frames.len(), 1);
+    assert!(same(&run3.frames[0], &run.frames[1]));
 }
 
 #[test]

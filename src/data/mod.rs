@@ -4,6 +4,7 @@
 //! model inputs, models predict, and the metrics module scores the predictions.
 
 pub mod category;
+pub mod depth_folder;
 pub mod sample;
 pub mod split;
 pub mod volume;

@@ -273,6 +273,26 @@ pub struct SampledFrame {
     pub gt_nocs: Vec<[f32; 3]>,
 }
 
+/// The model-input sampling of one cloud, as indices into `points`: `presample` random points, one per `voxel`
+/// cell, then `count` of those (with replacement when fewer) — GarmentTracking's pipeline, which
+/// [`sample_frame`] runs on a frame's garment points and a live caller runs on its own cloud.
+pub fn sample_points(
+    points: &[[f32; 3]],
+    presample: usize,
+    voxel: f32,
+    count: usize,
+    seed: u64,
+) -> Result<Vec<usize>> {
+    if points.is_empty() {
+        return Err(Error::invalid("no points to sample"));
+    }
+    let pre = sample_indices(points.len(), presample.min(points.len()), seed);
+    let pts: Vec<[f32; 3]> = pre.iter().map(|&i| points[i]).collect();
+    let keep = voxel_unique(&pts, voxel)?;
+    let pick = sample_indices(keep.len(), count, seed.wrapping_add(1));
+    Ok(pick.iter().map(|&j| pre[keep[j]]).collect())
+}
+
 /// GarmentTracking's per-frame input pipeline: garment points (cls 0) → `presample` of them at random → one
 /// per `voxel` cell → `count` at random (seeded). Where fewer than `count` cells are occupied, points repeat
 /// (GarmentTracking asserts instead; small synthetic frames need the padding).
@@ -292,14 +312,10 @@ pub fn sample_frame(
     }
     let all: Vec<[f32; 3]> = fg.iter().map(|&i| frame.points[i]).collect();
     check_points(&all, &format!("frame {} points", frame.key))?;
-    let pre: Vec<usize> = sample_indices(fg.len(), presample.min(fg.len()), seed)
+    let idx: Vec<usize> = sample_points(&all, presample, voxel, count, seed)?
         .into_iter()
         .map(|j| fg[j])
         .collect();
-    let pts: Vec<[f32; 3]> = pre.iter().map(|&i| frame.points[i]).collect();
-    let keep = voxel_unique(&pts, voxel)?;
-    let pick = sample_indices(keep.len(), count, seed.wrapping_add(1));
-    let idx: Vec<usize> = pick.iter().map(|&j| pre[keep[j]]).collect();
     Ok(SampledFrame {
         key: frame.key.clone(),
         points: idx.iter().map(|&i| frame.points[i]).collect(),

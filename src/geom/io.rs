@@ -2,7 +2,7 @@
 //! small reader here. PLY is hand-written because the reader needs only positions and faces, and the PLY crates on
 //! crates.io (`ply-rs` and its forks) are unmaintained; the subset here is ~150 lines and fully tested.
 
-use std::io::{BufRead, BufReader};
+use std::io::{BufRead, BufReader, Read};
 use std::path::Path;
 
 use super::TriMesh;
@@ -153,41 +153,70 @@ struct Element {
     props: Vec<Prop>,
 }
 
-/// Reads values of one PLY body, either whitespace-separated text or packed binary.
+/// Reads values of one PLY body, either whitespace-separated text (one element instance per line, as the format
+/// prescribes, so a header whose counts lie shows up at the first line of the wrong length) or packed binary.
 struct PlyBody<'a, R: BufRead> {
     reader: &'a mut R,
     format: PlyFormat,
     tokens: std::vec::IntoIter<String>,
 }
 
+impl Scalar {
+    fn is_integer(self) -> bool {
+        !matches!(self, Scalar::F32 | Scalar::F64)
+    }
+}
+
 impl<R: BufRead> PlyBody<'_, R> {
-    fn read(&mut self, t: Scalar, path: &Path) -> Result<f64> {
-        let bad = |what: &str| Error::invalid(format!("{}: PLY {what}", path.display()));
-        if self.format == PlyFormat::Ascii {
-            loop {
-                if let Some(tok) = self.tokens.next() {
-                    return tok.parse::<f64>().map_err(|_| bad("bad number"));
-                }
-                let mut line = String::new();
-                let n = self
-                    .reader
-                    .read_line(&mut line)
-                    .map_err(|e| Error::io(path, e))?;
-                if n == 0 {
-                    return Err(bad("body ends early"));
-                }
-                self.tokens = line
-                    .split_whitespace()
-                    .map(str::to_owned)
-                    .collect::<Vec<_>>()
-                    .into_iter();
+    /// Starts the next element instance: for text, reads its line (blank lines skipped).
+    fn start_record(&mut self) -> std::result::Result<(), String> {
+        if self.format != PlyFormat::Ascii {
+            return Ok(());
+        }
+        loop {
+            let mut line = String::new();
+            let n = self
+                .reader
+                .read_line(&mut line)
+                .map_err(|e| format!("unreadable: {e}"))?;
+            if n == 0 {
+                return Err("missing: the body ends early".into());
             }
+            let tokens: Vec<String> = line.split_whitespace().map(str::to_owned).collect();
+            if !tokens.is_empty() {
+                self.tokens = tokens.into_iter();
+                return Ok(());
+            }
+        }
+    }
+
+    /// Ends an element instance: for text, its line must hold nothing more.
+    fn end_record(&mut self) -> std::result::Result<(), String> {
+        let left = self.tokens.len();
+        if left > 0 {
+            return Err(format!("has {left} value(s) more than its properties"));
+        }
+        Ok(())
+    }
+
+    fn read(&mut self, t: Scalar) -> std::result::Result<f64, String> {
+        if self.format == PlyFormat::Ascii {
+            let tok = self
+                .tokens
+                .next()
+                .ok_or_else(|| "has fewer values than its properties".to_string())?;
+            let v = if t.is_integer() {
+                tok.parse::<i64>().map(|v| v as f64).ok()
+            } else {
+                tok.parse::<f64>().ok()
+            };
+            return v.ok_or_else(|| format!("has a bad number '{tok}'"));
         }
         let mut buf = [0u8; 8];
         let b = &mut buf[..t.size()];
         self.reader
             .read_exact(b)
-            .map_err(|_| bad("body ends early"))?;
+            .map_err(|_| "missing: the body ends early".to_string())?;
         if self.format == PlyFormat::BinaryBe {
             b.reverse();
         }
@@ -201,6 +230,17 @@ impl<R: BufRead> PlyBody<'_, R> {
             Scalar::F32 => f32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64,
             Scalar::F64 => f64::from_le_bytes(buf),
         })
+    }
+
+    /// Whether anything but blank text follows the last element.
+    fn has_trailing_data(&mut self) -> bool {
+        let mut rest = Vec::new();
+        // Bounded: a few bytes tell.
+        let _ = self.reader.by_ref().take(4096).read_to_end(&mut rest);
+        match self.format {
+            PlyFormat::Ascii => rest.iter().any(|c| !c.is_ascii_whitespace()),
+            _ => !rest.is_empty(),
+        }
     }
 }
 
@@ -271,18 +311,31 @@ fn load_ply(reader: &mut impl BufRead, path: &Path) -> Result<TriMesh> {
         tokens: Vec::new().into_iter(),
     };
     let mut mesh = TriMesh::default();
+    let ascii = format == PlyFormat::Ascii;
     for el in &elements {
         // An element without properties reads nothing, whatever its count says (a lying count of 10¹⁸ would
         // otherwise loop for ever: found by the mesh_import fuzzer, fuzz/regressions/mesh_import/).
         if el.props.is_empty() {
             continue;
         }
-        for _ in 0..el.count {
+        for i in 0..el.count {
+            // Every problem names the element instance, and says when the header's count is the likely liar.
+            let at = |what: String| {
+                let hint = if what.starts_with("missing") {
+                    format!(" (the header's {} count is {})", el.name, el.count)
+                } else if ascii {
+                    " (is a count in the header wrong?)".to_string()
+                } else {
+                    String::new()
+                };
+                bad(format!("{} {i} {what}{hint}", el.name))
+            };
+            body.start_record().map_err(at)?;
             let mut xyz = [f64::NAN; 3];
             for p in &el.props {
                 match p {
                     Prop::Scalar(name, t) => {
-                        let v = body.read(*t, path)?;
+                        let v = body.read(*t).map_err(at)?;
                         match name.as_str() {
                             "x" => xyz[0] = v,
                             "y" => xyz[1] = v,
@@ -291,22 +344,25 @@ fn load_ply(reader: &mut impl BufRead, path: &Path) -> Result<TriMesh> {
                         }
                     }
                     Prop::List(name, ct, it) => {
-                        let n = body.read(*ct, path)? as usize;
-                        if n > 1024 {
-                            return Err(bad(format!("face with {n} corners")));
+                        let n = body.read(*ct).map_err(at)?;
+                        if !(0.0..=1024.0).contains(&n) {
+                            return Err(at(format!("has a list of {n} values (at most 1024)")));
                         }
+                        let n = n as usize;
                         let mut idx = Vec::with_capacity(n);
                         for _ in 0..n {
-                            let v = body.read(*it, path)?;
+                            let v = body.read(*it).map_err(at)?;
                             if v < 0.0 {
-                                return Err(bad("negative face index".into()));
+                                return Err(at("has a negative vertex index".into()));
                             }
                             idx.push(v as u32);
                         }
                         if el.name == "face" && (name == "vertex_indices" || name == "vertex_index")
                         {
                             if n < 3 {
-                                return Err(bad(format!("face with {n} corners")));
+                                return Err(at(format!(
+                                    "has {n} corner(s); a face needs 3 or more"
+                                )));
                             }
                             for k in 1..n - 1 {
                                 mesh.faces.push([idx[0], idx[k], idx[k + 1]]);
@@ -315,6 +371,7 @@ fn load_ply(reader: &mut impl BufRead, path: &Path) -> Result<TriMesh> {
                     }
                 }
             }
+            body.end_record().map_err(at)?;
             if el.name == "vertex" {
                 if xyz.iter().any(|c| c.is_nan()) {
                     return Err(bad("vertex without x, y, z".into()));
@@ -323,9 +380,16 @@ fn load_ply(reader: &mut impl BufRead, path: &Path) -> Result<TriMesh> {
             }
         }
     }
+    if body.has_trailing_data() {
+        return Err(bad(
+            "body has data after its last element (a count in the header is too small?)".into(),
+        ));
+    }
     let nv = mesh.verts.len() as u32;
-    if mesh.faces.iter().flatten().any(|&i| i >= nv) {
-        return Err(bad("face index out of range".into()));
+    if let Some(&i) = mesh.faces.iter().flatten().find(|&&i| i >= nv) {
+        return Err(bad(format!(
+            "face index {i} out of range: the file has {nv} vertices"
+        )));
     }
     Ok(mesh)
 }

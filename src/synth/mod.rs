@@ -211,6 +211,8 @@ pub struct SynthVideo {
     pub garment: Garment,
     /// The four cameras.
     pub cameras: Vec<Camera>,
+    /// The video's cloth colour offset (added to the outside and inside colours before shading).
+    pub colour_jitter: [f32; 3],
     /// Frames.
     pub frames: Vec<SynthFrame>,
 }
@@ -228,6 +230,15 @@ pub fn generate_video(
     cfg: &GenConfig,
     video: u32,
     garment: Option<&Garment>,
+) -> Result<SynthVideo> {
+    generate_with(cfg, video, garment, &[cfg.task])
+}
+
+fn generate_with(
+    cfg: &GenConfig,
+    video: u32,
+    garment: Option<&Garment>,
+    tasks: &[Task],
 ) -> Result<SynthVideo> {
     cfg.validate()?;
     let mut rng = video_rng(cfg.seed, video);
@@ -247,9 +258,9 @@ pub fn generate_video(
         }
     };
     let t0 = std::time::Instant::now();
-    let (frames, simulated_s) = simulate_timed(cfg, garment, &mut rng);
+    let (frames, simulated_s) = simulate_timed(cfg, garment, &mut rng, tasks);
     let t1 = std::time::Instant::now();
-    let mut v = render_video(cfg, video, garment, frames, &mut rng)?;
+    let mut v = render_framed(cfg, video, garment, frames, &mut rng, tasks.len() > 1)?;
     v.timings = Timings {
         simulated_s,
         simulate_wall_s: (t1 - t0).as_secs_f64(),
@@ -260,13 +271,37 @@ pub fn generate_video(
 
 /// Runs the task's script on `garment` and returns the recorded frames.
 pub fn simulate(cfg: &GenConfig, garment: &Garment, rng: &mut ChaCha8Rng) -> Vec<SimFrame> {
-    simulate_timed(cfg, garment, rng).0
+    simulate_timed(cfg, garment, rng, &[cfg.task]).0
+}
+
+/// Generates one long video of chained scripts: `tasks[0]`'s set-up (a flat layout, or a drop and crumple), then
+/// each task's actions on the garment as the previous one left it, `cfg.frames` recorded frames each (e.g.
+/// fold, flatten, flatten, … for a soak test; a flattening after a folding first undoes its folds, one after a
+/// flattening first piles the garment up again). `cfg.task` is not used. Refolding a garment that a flattening
+/// left not quite flat tangles it in the cloth solver (measured: a ball of 12 cm after the third script), so a
+/// soak folds once and then alternates piling and flattening. The garment is steered back towards where
+/// it started whenever a lift-and-lay would carry it further away, so a long chain stays in the cameras' view.
+pub fn generate_chained_video(
+    cfg: &GenConfig,
+    video: u32,
+    garment: Option<&Garment>,
+    tasks: &[Task],
+) -> Result<SynthVideo> {
+    if tasks.is_empty() || cfg.frames.saturating_mul(tasks.len()) > 100_000 {
+        return Err(Error::invalid(format!(
+            "a chained video needs 1 to 100000 frames in all, got {} tasks of {} frames",
+            tasks.len(),
+            cfg.frames
+        )));
+    }
+    generate_with(cfg, video, garment, tasks)
 }
 
 fn simulate_timed(
     cfg: &GenConfig,
     garment: &Garment,
     rng: &mut ChaCha8Rng,
+    tasks: &[Task],
 ) -> (Vec<SimFrame>, f64) {
     let mut params = cfg.cloth.clone();
     // Stiffness varies per video, standing in for VR-Garment's randomised `maxBending`.
@@ -275,7 +310,8 @@ fn simulate_timed(
     // the stretch constraints.
     let e = garment.edge_length.max(1e-3);
     params.thickness = params.thickness.clamp(0.5 * e, 0.8 * e);
-    let x0 = match cfg.task {
+    let first = tasks.first().copied().unwrap_or(cfg.task);
+    let x0 = match first {
         Task::Folding => script::flat_layout(garment, params.thickness, params.table_y, rng),
         Task::Flattening => {
             let h = rng.random_range(0.3..0.5);
@@ -286,9 +322,30 @@ fn simulate_timed(
     let every = (1.0 / (cfg.fps * cfg.cloth.dt)).round() as usize;
     let mut s = Session::new(cloth, garment, every, cfg.frames);
     let duration = cfg.frames as f32 / cfg.fps;
-    match cfg.task {
-        Task::Folding => script::run_folding(&mut s, rng, duration),
-        Task::Flattening => script::run_flattening(&mut s, rng, duration),
+    match first {
+        Task::Folding => s.run(1.0),
+        Task::Flattening => script::crumple(&mut s, rng),
+    }
+    if tasks.len() > 1 {
+        s.keep_near_start();
+    }
+    s.start_recording();
+    for (k, task) in tasks.iter().enumerate() {
+        if k > 0 {
+            // A script cut short by its frame budget may end holding the garment: the person lets go.
+            s.release_all();
+            s.record_more(cfg.frames);
+        }
+        match task {
+            Task::Folding => script::fold(&mut s, rng, duration),
+            Task::Flattening => {
+                // After a flattening the garment lies flat: pile it up again first (recorded).
+                if k > 0 && tasks[k - 1] == Task::Flattening {
+                    script::pile(&mut s, rng);
+                }
+                script::flatten(&mut s, rng, duration)
+            }
+        }
     }
     let simulated = s.cloth.time as f64;
     (s.frames, simulated)
@@ -323,12 +380,28 @@ pub fn render_video(
     frames: Vec<SimFrame>,
     rng: &mut ChaCha8Rng,
 ) -> Result<SynthVideo> {
+    render_framed(cfg, video, garment, frames, rng, false)
+}
+
+/// [`render_video`], with the cameras framed on every frame (`all_frames`, for long chained videos whose garment
+/// moves about) or on the first and last.
+fn render_framed(
+    cfg: &GenConfig,
+    video: u32,
+    garment: &Garment,
+    frames: Vec<SimFrame>,
+    rng: &mut ChaCha8Rng,
+    all_frames: bool,
+) -> Result<SynthVideo> {
     let (Some(first), Some(last)) = (frames.first(), frames.last()) else {
         return Err(Error::invalid("simulation recorded no frames"));
     };
     // Look at the centre of the AABB over the first and last frames (VR-Garment's replay does the same).
     let mut both = first.verts.clone();
     both.extend_from_slice(&last.verts);
+    if all_frames {
+        both.extend(frames.iter().flat_map(|f| f.verts.iter().copied()));
+    }
     let bb = geom::aabb(&both).ok_or_else(|| Error::invalid("empty garment"))?;
     let centre = [0, 1, 2].map(|k| 0.5 * (bb[0][k] + bb[1][k]));
     let cameras = camera_rig(&cfg.camera, centre, rng);
@@ -356,6 +429,7 @@ pub fn render_video(
         instance: video,
         garment: garment.clone(),
         cameras,
+        colour_jitter: jitter,
         frames: out,
     })
 }
@@ -376,32 +450,10 @@ pub fn render_cloud(
     rng: &mut ChaCha8Rng,
 ) -> Result<PointCloud> {
     let nf = garment.faces.len() as u32;
-    let mut all_verts = verts.to_vec();
-    let mut faces = garment.faces.clone();
-    if cfg.table_points {
-        // A table patch under the garment's bounding box, padded 3 cm: the table seen around the cloth, small
-        // enough that most points stay on the garment.
-        let bb = geom::aabb(verts).ok_or_else(|| Error::invalid("empty garment"))?;
-        let (x0, x1, z0, z1) = (
-            bb[0][0] - 0.03,
-            bb[1][0] + 0.03,
-            bb[0][2] - 0.03,
-            bb[1][2] + 0.03,
-        );
-        let b = all_verts.len() as u32;
-        all_verts.extend_from_slice(&[
-            [x0, table_y, z0],
-            [x1, table_y, z0],
-            [x1, table_y, z1],
-            [x0, table_y, z1],
-        ]);
-        faces.push([b, b + 2, b + 1]);
-        faces.push([b, b + 3, b + 2]);
-    }
-    let normal = |f: [u32; 3]| {
-        let [a, b, c] = f.map(|i| all_verts[i as usize]);
-        geom::cross(geom::sub(b, a), geom::sub(c, a))
-    };
+    let geom::TriMesh {
+        verts: all_verts,
+        faces,
+    } = scene(cfg, garment, verts, table_y)?;
     let noise = (cfg.depth_noise > 0.0)
         .then(|| Normal::new(0.0f32, cfg.depth_noise))
         .transpose()
@@ -432,25 +484,10 @@ pub fn render_cloud(
                 let l = geom::norm(ray);
                 p = geom::add(p, geom::scale(ray, nd.sample(rng) / l));
             }
-            let nrm = normal(f);
-            let view = geom::sub(p, cam.eye);
-            let cos = geom::dot(nrm, view) / (geom::norm(nrm) * geom::norm(view)).max(1e-12);
-            let shade = 0.35 + 0.65 * cos.abs();
-            let (base, cls, nocs) = if t < nf {
-                let [na, nb, nc] = f.map(|i| garment.nocs[i as usize]);
-                let col = if cos < 0.0 { OUTSIDE } else { INSIDE };
-                (
-                    [0, 1, 2].map(|c| (col[c] + jitter[c]).clamp(0.0, 1.0)),
-                    0u8,
-                    geom::blend(b, na, nb, nc),
-                )
-            } else {
-                (TABLE, 1u8, [0.0; 3])
-            };
+            let (rgb, cls, nocs) = shade(garment, &all_verts, f, t < nf, b, p, cam.eye, jitter);
             pc.points.push(p);
             pc.nocs.push(nocs);
-            pc.rgb
-                .push(base.map(|c| (c * shade * 255.0).round().clamp(0.0, 255.0) as u8));
+            pc.rgb.push(rgb);
             pc.cls.push(cls);
             pc.view.push(vi as u8);
             pc.tri.push(t);
@@ -459,4 +496,141 @@ pub fn render_cloud(
         pc.sizes.push(picks.len() as i64);
     }
     Ok(pc)
+}
+
+/// What the cameras see at one instant: the garment at `verts` and, with `table_points`, a table patch under its
+/// bounding box padded 3 cm (the table seen around the cloth, small enough that most points stay on the
+/// garment). The garment's faces come first.
+fn scene(
+    cfg: &CameraConfig,
+    garment: &Garment,
+    verts: &[[f32; 3]],
+    table_y: f32,
+) -> Result<geom::TriMesh> {
+    let mut all_verts = verts.to_vec();
+    let mut faces = garment.faces.clone();
+    if cfg.table_points {
+        let bb = geom::aabb(verts).ok_or_else(|| Error::invalid("empty garment"))?;
+        let (x0, x1, z0, z1) = (
+            bb[0][0] - 0.03,
+            bb[1][0] + 0.03,
+            bb[0][2] - 0.03,
+            bb[1][2] + 0.03,
+        );
+        let b = all_verts.len() as u32;
+        all_verts.extend_from_slice(&[
+            [x0, table_y, z0],
+            [x1, table_y, z0],
+            [x1, table_y, z1],
+            [x0, table_y, z1],
+        ]);
+        faces.push([b, b + 2, b + 1]);
+        faces.push([b, b + 3, b + 2]);
+    }
+    Ok(geom::TriMesh {
+        verts: all_verts,
+        faces,
+    })
+}
+
+/// Colour, class and NOCS of a hit at `p` (barycentric `bary` in face `f`) seen from `eye`: the cloth's outside or
+/// inside colour (by the face's orientation to the ray) plus the video's jitter, or the table's, Lambert-like shaded.
+#[allow(clippy::too_many_arguments)]
+fn shade(
+    garment: &Garment,
+    verts: &[[f32; 3]],
+    f: [u32; 3],
+    on_garment: bool,
+    bary: [f32; 3],
+    p: [f32; 3],
+    eye: [f32; 3],
+    jitter: [f32; 3],
+) -> ([u8; 3], u8, [f32; 3]) {
+    let [a, b, c] = f.map(|i| verts[i as usize]);
+    let nrm = geom::cross(geom::sub(b, a), geom::sub(c, a));
+    let view = geom::sub(p, eye);
+    let cos = geom::dot(nrm, view) / (geom::norm(nrm) * geom::norm(view)).max(1e-12);
+    let shade = 0.35 + 0.65 * cos.abs();
+    let (base, cls, nocs) = if on_garment {
+        let [na, nb, nc] = f.map(|i| garment.nocs[i as usize]);
+        let col = if cos < 0.0 { OUTSIDE } else { INSIDE };
+        (
+            [0, 1, 2].map(|c| (col[c] + jitter[c]).clamp(0.0, 1.0)),
+            0u8,
+            geom::blend(bary, na, nb, nc),
+        )
+    } else {
+        (TABLE, 1u8, [0.0; 3])
+    };
+    let rgb = base.map(|c| (c * shade * 255.0).round().clamp(0.0, 255.0) as u8);
+    (rgb, cls, nocs)
+}
+
+/// Every pixel of one camera's view of the garment at `verts`: camera-space depth (0 where nothing is hit), colour,
+/// class (0 garment, 1 table, 255 nothing) and NOCS (garment pixels; 0 elsewhere), row-major. What a depth
+/// camera with a colour sensor and a garment mask records; the generator's clouds are random picks of these
+/// pixels (without depth noise).
+pub fn render_view(
+    cfg: &GenConfig,
+    cam: &Camera,
+    garment: &Garment,
+    verts: &[[f32; 3]],
+    jitter: [f32; 3],
+) -> Result<ViewImage> {
+    let nf = garment.faces.len() as u32;
+    let geom::TriMesh {
+        verts: all_verts,
+        faces,
+    } = scene(&cfg.camera, garment, verts, cfg.cloth.table_y)?;
+    let g = render::rasterize(cam, &all_verts, &faces);
+    let n = g.width * g.height;
+    let mut img = ViewImage {
+        width: g.width,
+        height: g.height,
+        depth: vec![0.0; n],
+        rgb: vec![[0; 3]; n],
+        cls: vec![255; n],
+        nocs: vec![[0.0; 3]; n],
+    };
+    for k in 0..n {
+        let t = g.tri[k];
+        if t == u32::MAX {
+            continue;
+        }
+        let f = faces[t as usize];
+        let [pa, pb, pc] = f.map(|i| all_verts[i as usize]);
+        let p = geom::blend(g.bary[k], pa, pb, pc);
+        let (rgb, cls, nocs) = shade(
+            garment,
+            &all_verts,
+            f,
+            t < nf,
+            g.bary[k],
+            p,
+            cam.eye,
+            jitter,
+        );
+        img.depth[k] = g.depth[k];
+        img.rgb[k] = rgb;
+        img.cls[k] = cls;
+        img.nocs[k] = nocs;
+    }
+    Ok(img)
+}
+
+/// One camera's full images of a frame ([`render_view`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ViewImage {
+    /// Width (px).
+    pub width: usize,
+    /// Height (px).
+    pub height: usize,
+    /// Camera-space depth (m); 0 where nothing is hit.
+    pub depth: Vec<f32>,
+    /// Colour.
+    pub rgb: Vec<[u8; 3]>,
+    /// 0 garment, 1 table, 255 nothing.
+    pub cls: Vec<u8>,
+    /// NOCS of garment pixels; 0 elsewhere.
+    pub nocs: Vec<[f32; 3]>,
 }

@@ -77,3 +77,117 @@ pub fn write_video(w: &mut Writer, video: &SynthVideo) -> Result<()> {
     }
     Ok(())
 }
+
+/// Writes `video` as a depth folder ([`crate::data::depth_folder`]) into the new folder `dir`: per frame and
+/// camera a 16-bit millimetre depth image, the colour image and the garment mask, NOCS images for the first
+/// frame, `cameras.json` and the canonical NOCS mesh — what a live RGB-D rig with a garment segmenter would
+/// record. Rendered afresh from the simulation (every pixel, without depth noise).
+pub fn write_depth_folder(
+    dir: &Path,
+    cfg: &crate::synth::GenConfig,
+    video: &SynthVideo,
+) -> Result<()> {
+    use crate::data::depth_folder::{
+        image_path, DepthCamera, DepthFolderMeta, DEPTH_FOLDER_FORMAT,
+    };
+    use crate::geom::depth::{CameraPose, Pinhole};
+    use crate::Error;
+    const DEPTH_SCALE: f32 = 0.001;
+    for kind in ["depth", "color", "mask", "nocs"] {
+        let d = dir.join(kind);
+        std::fs::create_dir_all(&d).map_err(|e| Error::io(&d, e))?;
+    }
+    let save = |img: image::DynamicImage, path: &Path| {
+        img.save(path)
+            .map_err(|e| Error::invalid(format!("writing {}: {e}", path.display())))
+    };
+    for (i, frame) in video.frames.iter().enumerate() {
+        for (k, cam) in video.cameras.iter().enumerate() {
+            let view = crate::synth::render_view(
+                cfg,
+                cam,
+                &video.garment,
+                &frame.sim.verts,
+                video.colour_jitter,
+            )?;
+            let (w, h) = (view.width as u32, view.height as u32);
+            // Millimetres; beyond 65.535 m (never, for these rigs) no reading.
+            let depth: Vec<u16> = view
+                .depth
+                .iter()
+                .map(|&d| {
+                    let mm = (d / DEPTH_SCALE).round();
+                    if (1.0..=65535.0).contains(&mm) {
+                        mm as u16
+                    } else {
+                        0
+                    }
+                })
+                .collect();
+            let depth = image::ImageBuffer::<image::Luma<u16>, _>::from_raw(w, h, depth)
+                .ok_or_else(|| Error::invalid("depth image size"))?;
+            save(depth.into(), &image_path(dir, "depth", i, k))?;
+            let rgb: Vec<u8> = view.rgb.iter().flatten().copied().collect();
+            let rgb = image::RgbImage::from_raw(w, h, rgb)
+                .ok_or_else(|| Error::invalid("colour image size"))?;
+            save(rgb.into(), &image_path(dir, "color", i, k))?;
+            let mask: Vec<u8> = view
+                .cls
+                .iter()
+                .map(|&c| if c == 0 { 255 } else { 0 })
+                .collect();
+            let mask = image::GrayImage::from_raw(w, h, mask)
+                .ok_or_else(|| Error::invalid("mask image size"))?;
+            save(mask.into(), &image_path(dir, "mask", i, k))?;
+            if i == 0 {
+                let nocs: Vec<u16> = view
+                    .nocs
+                    .iter()
+                    .flatten()
+                    .map(|&n| (n.clamp(0.0, 1.0) * 65535.0).round() as u16)
+                    .collect();
+                let nocs = image::ImageBuffer::<image::Rgb<u16>, _>::from_raw(w, h, nocs)
+                    .ok_or_else(|| Error::invalid("NOCS image size"))?;
+                save(nocs.into(), &image_path(dir, "nocs", i, k))?;
+            }
+        }
+    }
+    let g = &video.garment;
+    crate::geom::io::write_ply_ascii(
+        &dir.join("canonical_nocs.ply"),
+        &crate::geom::TriMesh {
+            verts: g.nocs.clone(),
+            faces: g.faces.clone(),
+        },
+    )?;
+    let meta = DepthFolderMeta {
+        format: DEPTH_FOLDER_FORMAT.into(),
+        category: g.category.slug().into(),
+        fps: cfg.fps,
+        frames: video.frames.len(),
+        depth_scale: DEPTH_SCALE,
+        cameras: video
+            .cameras
+            .iter()
+            .map(|c| DepthCamera {
+                width: c.intr.width,
+                height: c.intr.height,
+                intrinsics: Pinhole {
+                    fx: c.intr.fx,
+                    fy: c.intr.fy,
+                    cx: c.intr.cx,
+                    cy: c.intr.cy,
+                },
+                pose: CameraPose {
+                    rot: c.rot,
+                    eye: c.eye,
+                },
+            })
+            .collect(),
+    };
+    let path = dir.join("cameras.json");
+    let json = serde_json::to_string_pretty(&meta)
+        .map_err(|e| Error::invalid(format!("cameras.json: {e}")))?;
+    std::fs::write(&path, json + "\n").map_err(|e| Error::io(&path, e))?;
+    Ok(())
+}

@@ -37,7 +37,15 @@ pub struct Session<'g> {
     every: usize,
     steps: usize,
     max_frames: usize,
+    /// Table point (x, z) that lift-and-lay steers the garment back towards (chained scripts), if any.
+    home: Option<[f32; 2]>,
+    /// The folds done by [`fold`] and not yet undone: per fold, each hand's (hand, pattern point grasped, world
+    /// position it was grasped at). A following [`flatten`] undoes them in reverse order.
+    folds: Vec<Vec<FoldGrasp>>,
 }
+
+/// One hand's part of a fold: (hand, pattern point grasped, world position it was grasped at).
+type FoldGrasp = (usize, [f32; 2], [f32; 3]);
 
 impl<'g> Session<'g> {
     /// A session recording every `every` frame steps, at most `max_frames` frames.
@@ -50,6 +58,8 @@ impl<'g> Session<'g> {
             every: every.max(1),
             steps: 0,
             max_frames,
+            home: None,
+            folds: Vec::new(),
         }
     }
 
@@ -68,6 +78,19 @@ impl<'g> Session<'g> {
         let frames_left = self.max_frames.saturating_sub(self.frames.len()) as f32;
         let steps_left = frames_left * self.every as f32 - (self.steps % self.every) as f32;
         steps_left * self.cloth.params.dt
+    }
+
+    /// From now on, a lift-and-lay moves the garment towards its present centre rather than away from it: a long
+    /// chain of scripts would otherwise random-walk it off the table and out of the cameras' view.
+    pub fn keep_near_start(&mut self) {
+        self.home = geom::aabb(&self.cloth.x)
+            .map(|bb| [0.5 * (bb[0][0] + bb[1][0]), 0.5 * (bb[0][2] + bb[1][2])]);
+    }
+
+    /// Raises the recording's frame budget by `frames`, so that a further script can run on the same recording
+    /// (chained tasks: fold, then flatten, then fold again, …).
+    pub fn record_more(&mut self, frames: usize) {
+        self.max_frames = self.max_frames.saturating_add(frames);
     }
 
     /// Whether all frames are recorded.
@@ -444,10 +467,16 @@ fn fold_plan(g: &Garment, rng: &mut ChaCha8Rng) -> Vec<Fold> {
 /// The folding script: settle the flat layout (unrecorded), then record while executing the fold plan in
 /// `duration` seconds of recording; the rest of the recording lets the folded garment settle.
 pub fn run_folding(s: &mut Session, rng: &mut ChaCha8Rng, duration: f32) {
-    let table = s.cloth.params.table_y;
-    let t = s.cloth.params.thickness;
     s.run(1.0);
     s.start_recording();
+    fold(s, rng, duration);
+}
+
+/// The folding actions on the garment as it lies now (recorded): the category's fold plan, fitted to the current
+/// layout, in `duration` seconds, then settling until the recording's frames are filled.
+pub fn fold(s: &mut Session, rng: &mut ChaCha8Rng, duration: f32) {
+    let table = s.cloth.params.table_y;
+    let t = s.cloth.params.thickness;
     let pose = fit_pose(&s.cloth.x, &s.garment.pattern);
     let plan = fold_plan(s.garment, rng);
     let per = ((duration - 0.6) / plan.len() as f32).max(0.8);
@@ -457,6 +486,7 @@ pub fn run_folding(s: &mut Session, rng: &mut ChaCha8Rng, duration: f32) {
             return;
         }
         let mut targets = Vec::new();
+        let mut grasped = Vec::new();
         let mut max_dist = 0.0f32;
         // The fold line in world (x, z), from the layout pose fitted at the start.
         let a = pose.apply(fold.line_point);
@@ -474,6 +504,7 @@ pub fn run_folding(s: &mut Session, rng: &mut ChaCha8Rng, duration: f32) {
             let vi = vertex_near_pattern(s, p);
             let w = s.cloth.x[vi];
             s.grasp(hand, w);
+            grasped.push((hand, p, w));
             let q = reflect([w[0], w[2]], a, d);
             let layers = (k + 2) as f32;
             let ty = table + layers * t + 0.01;
@@ -481,6 +512,7 @@ pub fn run_folding(s: &mut Session, rng: &mut ChaCha8Rng, duration: f32) {
             targets.push((hand, [q[0], ty, q[1]]));
         }
         let lift = (0.5 * max_dist).clamp(0.05, 0.25) * rng.random_range(0.8..1.2);
+        s.folds.push(grasped);
         s.move_hands(&targets, 0.7 * per, lift);
         s.release_all();
         s.run(0.3 * per);
@@ -488,15 +520,61 @@ pub fn run_folding(s: &mut Session, rng: &mut ChaCha8Rng, duration: f32) {
     s.finish();
 }
 
+/// Undoes the folds [`fold`] left, last first, in about half of `duration`: each hand grasps the pattern point it
+/// folded (now on top of the stack) and carries it back to where it was grasped. Lifting a garment folded over
+/// itself by two corners tangles it in the cloth solver; unfolding is also what a person does.
+fn unfold(s: &mut Session, rng: &mut ChaCha8Rng, duration: f32) {
+    let folds = std::mem::take(&mut s.folds);
+    if folds.is_empty() {
+        return;
+    }
+    let table = s.cloth.params.table_y;
+    let t = s.cloth.params.thickness;
+    let per = (0.5 * duration / folds.len() as f32).max(0.8);
+    for fold in folds.iter().rev() {
+        if s.done() {
+            return;
+        }
+        let mut targets = Vec::new();
+        let mut max_dist = 0.0f32;
+        for &(hand, p, w) in fold {
+            let vi = vertex_near_pattern(s, p);
+            let from = s.cloth.x[vi];
+            s.grasp(hand, from);
+            max_dist = max_dist.max(((from[0] - w[0]).powi(2) + (from[2] - w[2]).powi(2)).sqrt());
+            targets.push((hand, [w[0], table + t + 0.01, w[2]]));
+        }
+        let lift = (0.5 * max_dist).clamp(0.05, 0.25) * rng.random_range(0.8..1.2);
+        s.move_hands(&targets, 0.7 * per, lift);
+        s.release_all();
+        s.run(0.3 * per);
+    }
+}
+
 /// The flattening script: drop, then crumple by lifting and lowering a random point twice (unrecorded), then
 /// record a two-handed lift-and-lay and pick-and-place
 /// corrections until the covered area reaches 90 % of the flat area or the recording ends.
 pub fn run_flattening(s: &mut Session, rng: &mut ChaCha8Rng, duration: f32) {
-    let table = s.cloth.params.table_y;
+    crumple(s, rng);
+    s.start_recording();
+    flatten(s, rng, duration);
+}
+
+/// The flattening script's unrecorded set-up: drop under reduced gravity, then lift a random top-layer point
+/// until the garment hangs and lower it into a pile, twice.
+pub fn crumple(s: &mut Session, rng: &mut ChaCha8Rng) {
     // Crumple (VR-Garment): fall under reduced gravity, lift a random top-layer vertex, release.
     s.cloth.params.gravity = -3.0;
     s.run(1.2);
     s.cloth.params.gravity = -9.81;
+    pile(s, rng);
+}
+
+/// Lifts a random top-layer point until the garment hangs and lowers it onto the table along a small circle, so
+/// the garment piles up under the hand, twice: the crumpling of [`crumple`], and, recorded, what a chained
+/// flattening starts with when it follows another flattening.
+pub fn pile(s: &mut Session, rng: &mut ChaCha8Rng) {
+    let table = s.cloth.params.table_y;
     // Twice: grasp a random top-layer vertex, lift it until the garment hangs, then lower the hand onto the
     // table along a small circle, so the garment piles up under it, and release.
     for _ in 0..2 {
@@ -530,13 +608,22 @@ pub fn run_flattening(s: &mut Session, rng: &mut ChaCha8Rng, duration: f32) {
         s.release_all();
         s.run(0.6);
     }
-    s.start_recording();
+}
+
+/// The flattening actions on the garment as it lies now (recorded): the folds of a preceding [`fold`] undone (chained
+/// scripts), two-handed lift-and-lay while much of it is folded, pick-and-place corrections after, until it covers 90 % of its flat area or the recording's frames are
+/// filled; then settling until they are.
+pub fn flatten(s: &mut Session, rng: &mut ChaCha8Rng, duration: f32) {
     let scale = (duration / 8.0).clamp(0.6, 1.2);
     s.run(0.4 * scale);
+    // After a fold (chained scripts), its folds are undone first; the lift-and-lay is then only for what is
+    // still folded.
+    let unfolded = !s.folds.is_empty();
+    unfold(s, rng, duration);
     // Two-handed lift-and-lay, by the cuffs (shirts) or top corners and then the hem corners in turn, while much
     // is still folded
     // (coverage < 75 %); single-handed pick-and-place corrections once most of it is flat.
-    let mut action = 0;
+    let mut action = usize::from(unfolded);
     while !s.done() {
         let cov = covered_area(&s.cloth.x, &s.garment.faces) / s.garment.flat_area;
         if cov > 0.9 {
@@ -595,7 +682,12 @@ fn lift_and_lay(s: &mut Session, rng: &mut ChaCha8Rng, scale: f32, pair: [[f32; 
     let bb = geom::aabb(&s.cloth.x).unwrap_or([[0.0; 3]; 2]);
     let c = [0.5 * (bb[0][0] + bb[1][0]), 0.5 * (bb[0][2] + bb[1][2])];
     let ang: f32 = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
-    let d = [ang.cos(), ang.sin()];
+    let mut d = [ang.cos(), ang.sin()];
+    if let Some(h) = s.home {
+        if d[0] * (h[0] - c[0]) + d[1] * (h[1] - c[1]) < 0.0 {
+            d = [-d[0], -d[1]];
+        }
+    }
     let e = [-d[1], d[0]];
     for (hand, &i) in ids.iter().enumerate() {
         let p = s.cloth.x[i];

@@ -9,7 +9,9 @@
 //! Without `--data`, each category × task gets test videos generated on the fly with a fixed seed (instances the
 //! bundled checkpoints never saw). Writes `out/eval/results.json` (one row per model × category × task ×
 //! setting) and `out/eval/results.md` (the paper's Table 1 layout, and Table 4 when several noise levels or
-//! frame-keep ratios are given).
+//! frame-keep ratios are given), with pictures of them: `table1_<category>_<task>.png` (bars of D_corr, D_chamf,
+//! D_nocs per model) and, for several noise levels or frame-keep ratios, `robustness_{noise,keep}_<category>_<task>.png`
+//! (D_corr solid, D_nocs dashed, per model).
 
 mod common;
 
@@ -230,9 +232,17 @@ fn try_main() -> Result<()> {
     )?;
     let md = tables(&rows);
     std::fs::write(out.path().join("results.md"), &md)?;
+    let pictures = plots(&rows, out.path())?;
     out.commit()?;
     println!("{md}");
-    println!("wrote {}/results.json and results.md", args.out.display());
+    println!(
+        "wrote {}/results.json, results.md{}",
+        args.out.display(),
+        pictures
+            .iter()
+            .map(|p| format!(", {p}"))
+            .collect::<String>()
+    );
     Ok(())
 }
 
@@ -418,6 +428,135 @@ fn num(r: &Value, k: &str) -> f64 {
     r.get(k).and_then(Value::as_f64).unwrap_or(f64::NAN)
 }
 
+fn text<'a>(r: &'a Value, k: &str) -> &'a str {
+    r.get(k).and_then(Value::as_str).unwrap_or("")
+}
+
+/// A row's model, with its ablation arm where it has one.
+fn label(r: &Value) -> String {
+    let m = text(r, "model").to_string();
+    match (r["projection"].as_str(), r["deformation"].as_str()) {
+        (Some(p), Some(d)) => format!("{m} ({p}, {d})"),
+        _ => m,
+    }
+}
+
+/// Writes the pictures of the tables into `out` and returns their file names: per category × task a bar chart of
+/// Table 1's errors (noise 0, keep 1) and, where rows hold several noise levels or frame-keep ratios, line charts
+/// of D_corr (solid) and D_nocs (dashed) per model over them (the noise curve at the largest keep ratio, the
+/// keep curve at the lowest noise level).
+fn plots(rows: &[Value], out: &std::path::Path) -> Result<Vec<String>> {
+    use gaptdar::plot::{bar_chart, line_chart, BarChart, LineChart, Series, PALETTE};
+    let mut cells: Vec<(&str, &str)> = Vec::new();
+    for r in rows {
+        let cell = (text(r, "category"), text(r, "task"));
+        if !cells.contains(&cell) {
+            cells.push(cell);
+        }
+    }
+    let mut written = Vec::new();
+    for (c, t) in cells {
+        let cell: Vec<&Value> = rows
+            .iter()
+            .filter(|r| text(r, "category") == c && text(r, "task") == t)
+            .collect();
+        let base: Vec<&&Value> = cell
+            .iter()
+            .filter(|r| num(r, "noise") == 0.0 && num(r, "frame_keep") == 1.0)
+            .collect();
+        if !base.is_empty() {
+            let chart = BarChart {
+                title: format!("{c} {t}: Table 1 errors (cm, lower is better)"),
+                y_label: "cm".into(),
+                groups: vec!["D_corr".into(), "D_chamf".into(), "D_nocs".into()],
+                series: base
+                    .iter()
+                    .map(|r| {
+                        let v = vec![num(r, "D_corr_cm"), num(r, "D_chamf_cm"), num(r, "D_nocs")];
+                        (label(r), v)
+                    })
+                    .collect(),
+                width: 960,
+                height: 420,
+            };
+            let name = format!("table1_{c}_{t}.png");
+            gaptdar::viz::save_png(&bar_chart(&chart)?, &out.join(&name))?;
+            written.push(name);
+        }
+        // (key of the varied setting, key held fixed, its value, axis title, file tag)
+        let max_keep = cell
+            .iter()
+            .map(|r| num(r, "frame_keep"))
+            .fold(f64::NAN, f64::max);
+        let min_noise = cell
+            .iter()
+            .map(|r| num(r, "noise"))
+            .fold(f64::NAN, f64::min);
+        for (varied, fixed, at, axis, tag) in [
+            (
+                "noise",
+                "frame_keep",
+                max_keep,
+                "first-frame NOCS noise level",
+                "noise",
+            ),
+            (
+                "frame_keep",
+                "noise",
+                min_noise,
+                "fraction of frames kept",
+                "keep",
+            ),
+        ] {
+            let at_fixed: Vec<&&Value> = cell.iter().filter(|r| num(r, fixed) == at).collect();
+            let mut levels: Vec<f64> = at_fixed.iter().map(|r| num(r, varied)).collect();
+            levels.sort_by(f64::total_cmp);
+            levels.dedup();
+            if levels.len() < 2 {
+                continue;
+            }
+            let mut models: Vec<String> = Vec::new();
+            for r in &at_fixed {
+                if !models.contains(&label(r)) {
+                    models.push(label(r));
+                }
+            }
+            let mut series = Vec::new();
+            for (i, m) in models.iter().enumerate() {
+                for (metric, key, dashed) in
+                    [("D_corr", "D_corr_cm", false), ("D_nocs", "D_nocs", true)]
+                {
+                    let mut points: Vec<(f64, f64)> = at_fixed
+                        .iter()
+                        .filter(|r| label(r) == *m)
+                        .map(|r| (num(r, varied), num(r, key)))
+                        .collect();
+                    points.sort_by(|a, b| a.0.total_cmp(&b.0));
+                    series.push(Series {
+                        label: format!("{m} {metric}"),
+                        points,
+                        color: PALETTE[i % PALETTE.len()],
+                        dashed,
+                        markers: true,
+                    });
+                }
+            }
+            let chart = LineChart {
+                title: format!("{c} {t}: robustness ({fixed} {at})"),
+                x_label: axis.into(),
+                y_label: "cm".into(),
+                series,
+                width: 800,
+                height: 420,
+            };
+            let name = format!("robustness_{tag}_{c}_{t}.png");
+            gaptdar::viz::save_png(&line_chart(&chart)?, &out.join(&name))?;
+            written.push(name);
+        }
+    }
+    Ok(written)
+}
+
 /// Table 1 (per category: folding A_3cm, A_5cm, D_corr, D_chamf, D_nocs; flattening A_5cm, A_10cm, D_corr,
 /// D_chamf, D_nocs) at noise 0 / keep 1, and Table 4 (D_nocs per noise level and frame-keep ratio).
 fn tables(rows: &[Value]) -> String {
@@ -427,13 +566,6 @@ fn tables(rows: &[Value]) -> String {
     md += "| category | model | fold A_3cm | fold A_5cm | fold D_corr | fold D_chamf | fold D_nocs | flat A_5cm | flat A_10cm | flat D_corr | flat D_chamf | flat D_nocs |\n";
     md += "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n";
     let base = |r: &&Value| num(r, "noise") == 0.0 && num(r, "frame_keep") == 1.0;
-    let label = |r: &Value| -> String {
-        let m = r["model"].as_str().unwrap_or("").to_string();
-        match (r["projection"].as_str(), r["deformation"].as_str()) {
-            (Some(p), Some(d)) => format!("{m} ({p}, {d})"),
-            _ => m,
-        }
-    };
     let mut keys: Vec<(String, String)> = rows
         .iter()
         .filter(base)

@@ -2,7 +2,8 @@
 //!
 //! With no arguments: generates a short synthetic Shirt folding video (fixed seed, an instance the bundled
 //! checkpoint never saw), tracks it with `checkpoints/garmenttracking-shirt`, prints a per-frame table and a
-//! summary, and writes `out/track/` (metrics.json, a PNG per frame, a contact sheet, PLY predictions).
+//! summary, and writes `out/track/` (metrics.json, a labelled PNG per frame, a contact sheet, errors.png — the
+//! per-frame D_corr / D_chamf / D_nocs, with `--baseline` also the nn-propagation baseline's — PLY predictions).
 //!
 //! ```text
 //! cargo run --release --example track
@@ -71,6 +72,9 @@ struct Args {
     /// Record the library's spans to trace-*.json (chrome://tracing, Perfetto).
     #[arg(long)]
     tracing: bool,
+    /// Also track the video with the nn-propagation baseline and draw its curves (dashed) in errors.png.
+    #[arg(long)]
+    baseline: bool,
 }
 
 fn main() -> std::process::ExitCode {
@@ -145,11 +149,52 @@ fn try_main() -> Result<()> {
     // Models that reconstruct a surface (GarmentNets' marching cubes) draw it in a fourth panel.
     model.set_surface_extraction(!args.no_surface);
     let run = track_video(&ds, video, model.as_mut(), &opts)?;
+    // The baseline on the same video and frames, with its own input sizes.
+    let baseline = if args.baseline {
+        let mut nn = gaptdar::models::load_tracker(gaptdar::models::NN_PROPAGATION, &dev)?;
+        let nn_opts = common::track_options(
+            nn.as_ref(),
+            args.noise,
+            args.frame_keep,
+            args.exact_gt,
+            args.seed,
+        );
+        let b = track_video(&ds, video, nn.as_mut(), &nn_opts)?;
+        let s = b.report().summary;
+        println!(
+            "baseline {}: D_nocs {:.2} cm, D_chamf {:.2} cm, D_corr {:.2} cm",
+            nn.name(),
+            s.d_nocs_cm,
+            s.d_chamf_cm,
+            s.d_corr_cm
+        );
+        Some(b)
+    } else {
+        None
+    };
     report(&run, model.as_ref(), &name, category, task, out.path())?;
-    draw(&run, out.path())?;
+    draw(&ds, video, &run, out.path())?;
+    let mut runs = vec![(run.model.as_str(), run.records.as_slice())];
+    if let Some(b) = &baseline {
+        runs.push((b.model.as_str(), b.records.as_slice()));
+    }
+    let title = format!(
+        "{} on {category} {task}, video {}: per-frame errors{}",
+        run.model,
+        run.video_id,
+        if baseline.is_some() {
+            " (dashed: baseline)"
+        } else {
+            ""
+        }
+    );
+    viz::save_png(
+        &gaptdar::plot::errors_chart(&title, &runs)?,
+        &out.path().join("errors.png"),
+    )?;
     out.commit()?;
     println!(
-        "wrote {}/{{metrics.json, frame_*.png, contact_sheet.png, pred_*.ply}} (panels: input coloured by predicted NOCS | predicted complete garment | ground truth [| GaPT-DAR's plane view] [| GarmentNets' reconstructed surface, also surface_*.ply]) in {:.1} s",
+        "wrote {}/{{metrics.json, errors.png, frame_*.png, contact_sheet.png, pred_*.ply}} (panels: input coloured by predicted NOCS | predicted complete garment | ground truth [| GaPT-DAR's plane view] [| GarmentNets' reconstructed surface, also surface_*.ply]) in {:.1} s",
         args.out.display(),
         t0.elapsed().as_secs_f64()
     );
@@ -253,21 +298,23 @@ fn report(
     Ok(())
 }
 
-/// A PNG per frame (and the model-specific panels), the contact sheet, PLY predictions and surfaces.
-fn draw(run: &TrackRun, out: &Path) -> Result<()> {
-    // One camera for the whole video, framed on the first frame's GT.
-    let cam = viz::overview_camera(&run.frames[0].gt_mesh_points)?;
+/// A labelled PNG per frame (and the model-specific panels), the contact sheet, PLY predictions and surfaces.
+fn draw(ds: &Dataset, video: &gaptdar::data::Video, run: &TrackRun, out: &Path) -> Result<()> {
+    // One view for the whole video, fit to the GT mesh of all its frames (the same for every model).
+    let mut gt = Vec::new();
+    for i in video.frames.clone() {
+        gt.extend(ds.read_frame(i)?.mesh.verts);
+    }
+    let view = viz::VideoView::fit(&gt)?;
     let mut panels = Vec::new();
-    for (i, f) in run.frames.iter().enumerate() {
-        let mut img = viz::frame_panels(f, &cam);
-        if let Some(view) = &f.prediction.plane_view {
-            img = viz::beside(
-                &img,
-                &viz::plane_panel(view, &f.mesh_nocs, f.gt_plane_normal),
-            );
-        }
+    for (i, (f, r)) in run.frames.iter().zip(&run.records).enumerate() {
+        let caption = viz::FrameCaption {
+            model: &run.model,
+            step: i,
+            steps: run.frames.len(),
+        };
+        let img = viz::frame_picture(f, r, &view, caption)?;
         if let Some(surface) = &f.prediction.surface {
-            img = viz::beside(&img, &viz::surface_panel(surface, &cam));
             gaptdar::geom::io::write_ply_ascii(
                 &out.join(format!("surface_{i:03}.ply")),
                 &gaptdar::geom::TriMesh {

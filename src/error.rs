@@ -147,6 +147,9 @@ pub enum Error {
     /// An error from candle.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
+    /// A plot that could not be drawn (`gaptdar::plot`; the drawing library's error).
+    #[error("plot error: {0}")]
+    Plot(String),
     /// A JSON (de)serialisation error outside zarr metadata.
     #[error("json error: {0}")]
     Json(#[from] serde_json::Error),

@@ -50,6 +50,7 @@ pub mod metrics;
 pub mod models;
 pub mod nn;
 pub mod output;
+pub mod plot;
 pub mod synth;
 pub mod track;
 pub mod train;

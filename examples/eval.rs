@@ -483,7 +483,7 @@ fn plots(rows: &[Value], out: &std::path::Path) -> Result<Vec<String>> {
             gaptdar::viz::save_png(&bar_chart(&chart)?, &out.join(&name))?;
             written.push(name);
         }
-        // (key of the varied setting, key held fixed, its value, axis title, file tag)
+        // (key of the varied setting, key held fixed, its value, its name, axis title, file tag)
         let max_keep = cell
             .iter()
             .map(|r| num(r, "frame_keep"))
@@ -492,11 +492,12 @@ fn plots(rows: &[Value], out: &std::path::Path) -> Result<Vec<String>> {
             .iter()
             .map(|r| num(r, "noise"))
             .fold(f64::NAN, f64::min);
-        for (varied, fixed, at, axis, tag) in [
+        for (varied, fixed, at, fixed_name, axis, tag) in [
             (
                 "noise",
                 "frame_keep",
                 max_keep,
+                "frame keep",
                 "first-frame NOCS noise level",
                 "noise",
             ),
@@ -504,6 +505,7 @@ fn plots(rows: &[Value], out: &std::path::Path) -> Result<Vec<String>> {
                 "frame_keep",
                 "noise",
                 min_noise,
+                "noise level",
                 "fraction of frames kept",
                 "keep",
             ),
@@ -542,7 +544,7 @@ fn plots(rows: &[Value], out: &std::path::Path) -> Result<Vec<String>> {
                 }
             }
             let chart = LineChart {
-                title: format!("{c} {t}: robustness ({fixed} {at})"),
+                title: format!("{c} {t}: robustness (at {fixed_name} {at})"),
                 x_label: axis.into(),
                 y_label: "cm".into(),
                 series,

@@ -52,6 +52,29 @@ fn generate_track_and_draw() {
         gt_pixels > 500,
         "{gt_pixels} garment pixels in the GT panel"
     );
+    // The labelled pictures the example writes: one view fit to the video's GT meshes, a header, titled panels.
+    let mut gt = Vec::new();
+    for i in ds.videos()[0].frames.clone() {
+        gt.extend(ds.read_frame(i).unwrap().mesh.verts);
+    }
+    let view = viz::VideoView::fit(&gt).unwrap();
+    let caption = viz::FrameCaption {
+        model: &run.model,
+        step: 0,
+        steps: run.frames.len(),
+    };
+    let labelled = viz::frame_picture(&run.frames[0], &run.records[0], &view, caption).unwrap();
+    assert_eq!(labelled.width(), 3 * viz::PANEL_W);
+    let header_ink = (0..viz::HEADER_H)
+        .flat_map(|y| (0..labelled.width()).map(move |x| (x, y)))
+        .filter(|&(x, y)| labelled.get_pixel(x, y).0[0] < 128)
+        .count();
+    assert!(header_ink > 200, "{header_ink} dark pixels in the header");
+    let errors = gaptdar::plot::errors_chart("errors", &[(&run.model, &run.records)]).unwrap();
+    assert_eq!(
+        (errors.width(), errors.height()),
+        (gaptdar::plot::ERRORS_W, gaptdar::plot::ERRORS_H)
+    );
     let sheet = viz::contact_sheet(&panels, 4).unwrap();
     assert_eq!(
         (sheet.width(), sheet.height()),

@@ -150,7 +150,10 @@ fn try_main() -> Result<()> {
     model.set_surface_extraction(!args.no_surface);
     let run = track_video(&ds, video, model.as_mut(), &opts)?;
     // The baseline on the same video and frames, with its own input sizes.
-    let baseline = if args.baseline {
+    if args.baseline && args.model.0 == ModelKind::NnPropagation {
+        eprintln!("--baseline: the model is the nn-propagation baseline already; tracking it once");
+    }
+    let baseline = if args.baseline && args.model.0 != ModelKind::NnPropagation {
         let mut nn = gaptdar::models::load_tracker(gaptdar::models::NN_PROPAGATION, &dev)?;
         let nn_opts = common::track_options(
             nn.as_ref(),
@@ -172,7 +175,15 @@ fn try_main() -> Result<()> {
     } else {
         None
     };
-    report(&run, model.as_ref(), &name, category, task, out.path())?;
+    report(
+        &run,
+        baseline.as_ref(),
+        model.as_ref(),
+        &name,
+        category,
+        task,
+        out.path(),
+    )?;
     draw(&ds, video, &run, out.path())?;
     let mut runs = vec![(run.model.as_str(), run.records.as_slice())];
     if let Some(b) = &baseline {
@@ -222,9 +233,11 @@ fn dataset(args: &Args, out: &Path, category: Category, task: Task) -> Result<Da
     Ok(Dataset::open(&generated)?)
 }
 
-/// The per-frame table and summary on stdout, and `metrics.json`.
+/// The per-frame table and summary on stdout, and `metrics.json` (with the baseline's summary under
+/// `"baseline"` where `--baseline` tracked it).
 fn report(
     run: &TrackRun,
+    baseline: Option<&TrackRun>,
     model: &dyn PoseTracker,
     checkpoint: &str,
     category: Category,
@@ -290,6 +303,12 @@ fn report(
     });
     if let serde_json::Value::Object(m) = &mut metrics {
         m.extend(s.metric_fields());
+        if let Some(b) = baseline {
+            let mut fields = serde_json::Map::new();
+            fields.insert("model".into(), b.model.clone().into());
+            fields.extend(b.report().summary.metric_fields());
+            m.insert("baseline".into(), fields.into());
+        }
     }
     std::fs::write(
         out.join("metrics.json"),

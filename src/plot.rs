@@ -1,6 +1,7 @@
-//! Plots of tracking errors, drawn with [`plotters`] into an [`RgbImage`] (bitmap backend, the crate's embedded
-//! font [`viz::FONT_TTF`](crate::viz::FONT_TTF): no system font is read and the pixels are the same on every
-//! machine): line charts ([`line_chart`]; per-frame errors of a run and of a baseline, [`errors_chart`];
+//! Plots of tracking errors, drawn with [`plotters`] into an [`RgbImage`] (bitmap backend; plotters' font is the
+//! crate's embedded [`viz::FONT_TTF`](crate::viz::FONT_TTF), registered through its `ab_glyph` feature, and the
+//! labels are drawn with the same font by [`viz`](crate::viz): no system font is read and the pixels are the
+//! same on every machine): line charts ([`line_chart`]; per-frame errors of a run and of a baseline, [`errors_chart`];
 //! robustness curves) and grouped bar charts ([`bar_chart`]; a Table-1 cell per metric and model).
 //!
 //! Every function checks its input and returns [`Error::InvalidInput`] for an empty or inconsistent chart;
@@ -10,9 +11,9 @@ use crate::metrics::FrameRecord;
 use crate::viz::FONT_TTF;
 use crate::{Error, Result};
 use image::RgbImage;
+use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
 use plotters::prelude::*;
-use plotters::style::text_anchor::{HPos, Pos, VPos};
 use plotters::style::FontStyle;
 use std::sync::OnceLock;
 
@@ -145,25 +146,15 @@ fn padded(lo: f64, hi: f64) -> (f64, f64) {
     }
 }
 
-/// A tick label: the value with at most two decimals, trailing zeros dropped (2 → "2", 0.25 → "0.25").
-fn tick(v: &f64) -> String {
-    let s = format!("{v:.2}");
-    let s = s.trim_end_matches('0').trim_end_matches('.');
-    if s == "-0" {
-        "0".into()
-    } else {
-        s.into()
-    }
-}
-
 /// Height (px) of the band above a chart that holds its title.
 const TITLE_BAND: u32 = 34;
 /// Width (px) of the column right of a line chart that holds its legend.
 const LEGEND_W: u32 = 250;
 
-/// Draws a chart's title centred in its top band. (Captions, legends and group names are drawn with the
-/// crate's own text drawing, [`viz::draw_label`](crate::viz::draw_label): plotters 0.3's ab_glyph layout
-/// ignores glyph bearings, which misplaces "_" in names such as D_corr; its tick labels are digits.)
+/// Draws a chart's title centred in its top band. All text of a chart — title, legend, group names, tick labels,
+/// axis descriptions, bar values — is drawn with the crate's own text drawing
+/// ([`viz::draw_label`](crate::viz::draw_label)) after plotters has drawn the axes, grid and marks: plotters
+/// 0.3's ab_glyph layout ignores glyph bearings, which misplaces "_" and "." (D_corr, 0.25).
 fn draw_title(img: &mut RgbImage, title: &str) -> Result<()> {
     let w = img.width();
     let tw = crate::viz::label_width(17.0, title)?.min(w.saturating_sub(16));
@@ -194,6 +185,132 @@ fn legend_line(img: &mut RgbImage, (x, y): (f32, f32), len: f32, color: [u8; 3],
         }
         a += step;
     }
+}
+
+/// Round tick values inside `[lo, hi]` — multiples of 1, 2 or 5 × 10^k, at most about `n` of them — with their
+/// labels, every label with the decimals the step needs (0.5, 0.6; 0.002, 0.004; 10, 20).
+fn nice_ticks(lo: f64, hi: f64, n: usize) -> Vec<(f64, String)> {
+    let span = hi - lo;
+    if !span.is_finite() || span <= 0.0 {
+        return vec![(lo, format!("{lo}"))];
+    }
+    let raw = span / n.max(1) as f64;
+    let mag = 10f64.powf(raw.log10().floor());
+    let step = [1.0, 2.0, 5.0, 10.0]
+        .iter()
+        .map(|m| m * mag)
+        .find(|&s| s >= raw * (1.0 - 1e-9))
+        .unwrap_or(10.0 * mag);
+    let decimals = ((-step.log10().floor()).max(0.0) as usize).min(12);
+    let scale = 10f64.powi(decimals as i32);
+    let (first, last) = (
+        (lo / step - 1e-9).ceil() as i64,
+        (hi / step + 1e-9).floor() as i64,
+    );
+    (first..=last)
+        .map(|k| {
+            let v = (k as f64 * step * scale).round() / scale;
+            let v = if v == 0.0 { 0.0 } else { v };
+            (v, format!("{v:.decimals$}"))
+        })
+        .collect()
+}
+
+type Chart2d<'a, 'b> =
+    ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// Where a chart's text goes, in pixels of the whole picture, drawn after plotters is done (see [`draw_title`]).
+#[derive(Default)]
+struct AxisText {
+    /// `(x, y, text)`: a tick label centred below `(x, y)`.
+    below: Vec<(i32, i32, String)>,
+    /// `(x, y, text)`: a tick label right-aligned left of `(x, y)`.
+    left: Vec<(i32, i32, String)>,
+    /// `(x, y, text)`: a label centred on and just above `(x, y)` (bar values).
+    above: Vec<(i32, i32, String)>,
+    /// The x axis' description, centred below the ticks, and the plotting area's pixel ranges.
+    x_desc: Option<(String, std::ops::Range<i32>, std::ops::Range<i32>)>,
+    /// The y axes' descriptions (one per sub-chart), rotated, left of the ticks.
+    y_desc: Vec<(String, std::ops::Range<i32>, std::ops::Range<i32>)>,
+}
+
+/// Draws the axes of `c` (no plotters text), light grid lines at round ticks (`x_ticks` of them on x, none for
+/// `0`) and notes where their labels go.
+fn axes(
+    c: &mut Chart2d<'_, '_>,
+    x_ticks: usize,
+    y_ticks: usize,
+    text: &mut AxisText,
+) -> Result<()> {
+    c.configure_mesh()
+        .disable_mesh()
+        .set_all_tick_mark_size(0)
+        .x_label_formatter(&|_| String::new())
+        .y_label_formatter(&|_| String::new())
+        .draw()
+        .map_err(plot_err)?;
+    let (xr, yr) = (c.x_range(), c.y_range());
+    let grid = RGBColor(228, 228, 228);
+    for (y, label) in nice_ticks(yr.start, yr.end, y_ticks) {
+        c.draw_series(std::iter::once(PathElement::new(
+            vec![(xr.start, y), (xr.end, y)],
+            grid,
+        )))
+        .map_err(plot_err)?;
+        let (px, py) = c.backend_coord(&(xr.start, y));
+        text.left.push((px - 6, py, label));
+    }
+    if x_ticks > 0 {
+        for (x, label) in nice_ticks(xr.start, xr.end, x_ticks) {
+            c.draw_series(std::iter::once(PathElement::new(
+                vec![(x, yr.start), (x, yr.end)],
+                grid,
+            )))
+            .map_err(plot_err)?;
+            let (px, py) = c.backend_coord(&(x, yr.start));
+            text.below.push((px, py + 6, label));
+        }
+    }
+    Ok(())
+}
+
+/// Draws what [`axes`] and the charts noted, with the crate's text drawing.
+fn draw_axis_text(img: &mut RgbImage, text: &AxisText) -> Result<()> {
+    use crate::viz::{draw_label, label_width};
+    let ink = [40, 40, 40];
+    for (x, y, t) in &text.below {
+        let w = label_width(12.0, t)? as i32;
+        draw_label(img, (x - w / 2, *y), 12.0, ink, t, 200)?;
+    }
+    for (x, y, t) in &text.left {
+        let w = label_width(12.0, t)? as i32;
+        draw_label(img, (x - w, y - 8), 12.0, ink, t, 200)?;
+    }
+    for (x, y, t) in &text.above {
+        let w = label_width(12.0, t)? as i32;
+        draw_label(img, (x - w / 2, y - 17), 12.0, [0, 0, 0], t, 200)?;
+    }
+    if let Some((t, xr, yr)) = &text.x_desc {
+        let w = label_width(14.0, t)? as i32;
+        draw_label(
+            img,
+            ((xr.start + xr.end) / 2 - w / 2, yr.end + 22),
+            14.0,
+            [0, 0, 0],
+            t,
+            img.width(),
+        )?;
+    }
+    for (t, xr, yr) in &text.y_desc {
+        // Drawn level into a strip, turned a quarter counter-clockwise, pasted left of the tick labels.
+        let w = label_width(14.0, t)?.min(yr.len() as u32).max(1);
+        let mut strip = RgbImage::from_pixel(w + 4, 18, image::Rgb([255, 255, 255]));
+        draw_label(&mut strip, (2, 1), 14.0, [0, 0, 0], t, w)?;
+        let turned = image::imageops::rotate270(&strip);
+        let y = (yr.start + yr.end) / 2 - turned.height() as i32 / 2;
+        image::imageops::overlay(img, &turned, i64::from(xr.start - 56), i64::from(y));
+    }
+    Ok(())
 }
 
 /// Draws `chart`: the curves on shared axes, the title above and the legend in a column on the right. An empty
@@ -235,6 +352,7 @@ pub fn line_chart(chart: &LineChart) -> Result<RgbImage> {
     }
     let (x0, x1) = padded(x0, x1);
     let (y0, y1) = padded(y0, y1 * 1.08);
+    let mut text = AxisText::default();
     let mut img = render(chart.width, chart.height, |root| {
         let (area, _) = root.split_horizontally(chart.width - LEGEND_W);
         let mut c = ChartBuilder::on(&area)
@@ -244,17 +362,10 @@ pub fn line_chart(chart: &LineChart) -> Result<RgbImage> {
             .y_label_area_size(56)
             .build_cartesian_2d(x0..x1, y0..y1)
             .map_err(plot_err)?;
-        c.configure_mesh()
-            .x_desc(&chart.x_label)
-            .y_desc(&chart.y_label)
-            .x_label_formatter(&tick)
-            .y_label_formatter(&tick)
-            .label_style((FAMILY, 13))
-            .axis_desc_style((FAMILY, 14))
-            .light_line_style(RGBColor(238, 238, 238))
-            .max_light_lines(4)
-            .draw()
-            .map_err(plot_err)?;
+        axes(&mut c, 10, 8, &mut text)?;
+        let (xr, yr) = c.plotting_area().get_pixel_range();
+        text.x_desc = Some((chart.x_label.clone(), xr.clone(), yr.clone()));
+        text.y_desc.push((chart.y_label.clone(), xr, yr));
         for (s, pts) in &series {
             let color = rgb(s.color);
             let style = color.stroke_width(2);
@@ -273,6 +384,7 @@ pub fn line_chart(chart: &LineChart) -> Result<RgbImage> {
         Ok(())
     })?;
     draw_title(&mut img, &chart.title)?;
+    draw_axis_text(&mut img, &text)?;
     let x = (chart.width - LEGEND_W + 8) as f32;
     let rows = ((chart.height - TITLE_BAND - 8) / 18) as usize;
     for (i, (s, _)) in series.iter().enumerate().take(rows) {
@@ -345,6 +457,7 @@ pub fn bar_chart(chart: &BarChart) -> Result<RgbImage> {
     let top = (y + 24 + 24).min(chart.height - 80);
     let n = chart.series.len();
     let groups = chart.groups.len() as u32;
+    let mut text = AxisText::default();
     let mut img = render(chart.width, chart.height, |root| {
         let (_, body) = root.split_vertically(top);
         let areas = body.split_evenly((1, chart.groups.len()));
@@ -367,21 +480,9 @@ pub fn bar_chart(chart: &BarChart) -> Result<RgbImage> {
                 .y_label_area_size(50)
                 .build_cartesian_2d(0f64..n as f64, y0..y1)
                 .map_err(plot_err)?;
-            c.configure_mesh()
-                .disable_x_mesh()
-                .x_labels(2)
-                .x_label_formatter(&|_| String::new())
-                .y_label_formatter(&tick)
-                .y_desc(&chart.y_label)
-                .label_style((FAMILY, 12))
-                .axis_desc_style((FAMILY, 13))
-                .light_line_style(RGBColor(238, 238, 238))
-                .max_light_lines(4)
-                .draw()
-                .map_err(plot_err)?;
-            let digits = TextStyle::from((FAMILY, 12).into_font())
-                .color(&BLACK)
-                .pos(Pos::new(HPos::Center, VPos::Bottom));
+            axes(&mut c, 0, 6, &mut text)?;
+            let (xr, yr) = c.plotting_area().get_pixel_range();
+            text.y_desc.push((chart.y_label.clone(), xr, yr));
             for (s, &v) in values.iter().enumerate().filter(|(_, v)| v.is_finite()) {
                 let color = rgb(PALETTE[s % PALETTE.len()]);
                 let (l, r) = (s as f64 + 0.14, s as f64 + 0.86);
@@ -390,13 +491,14 @@ pub fn bar_chart(chart: &BarChart) -> Result<RgbImage> {
                     color.filled(),
                 )))
                 .map_err(plot_err)?;
-                let label = Text::new(format!("{v:.2}"), (s as f64 + 0.5, v), digits.clone());
-                c.draw_series(std::iter::once(label)).map_err(plot_err)?;
+                let (px, py) = c.backend_coord(&(s as f64 + 0.5, v.max(0.0)));
+                text.above.push((px, py, format!("{v:.2}")));
             }
         }
         Ok(())
     })?;
     draw_title(&mut img, &chart.title)?;
+    draw_axis_text(&mut img, &text)?;
     for ((name, _), (i, &(x, y))) in chart.series.iter().zip(spots.iter().enumerate()) {
         let color = image::Rgb(PALETTE[i % PALETTE.len()]);
         let r = imageproc::rect::Rect::at(x as i32, y as i32 + 2).of_size(14, 12);
@@ -464,4 +566,29 @@ pub fn errors_chart(title: &str, runs: &[(&str, &[FrameRecord])]) -> Result<RgbI
         width: ERRORS_W,
         height: ERRORS_H,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::nice_ticks;
+
+    #[test]
+    fn ticks_are_round_inside_the_range_and_labelled_with_the_step_decimals() {
+        let labels = |lo, hi, n| -> Vec<String> {
+            nice_ticks(lo, hi, n).into_iter().map(|(_, l)| l).collect()
+        };
+        assert_eq!(labels(0.0, 10.0, 5), ["0", "2", "4", "6", "8", "10"]);
+        assert_eq!(
+            labels(0.5, 1.0, 5),
+            ["0.5", "0.6", "0.7", "0.8", "0.9", "1.0"]
+        );
+        assert_eq!(
+            labels(0.0, 0.012, 6),
+            ["0.000", "0.002", "0.004", "0.006", "0.008", "0.010", "0.012"]
+        );
+        assert_eq!(labels(-1.0, 1.0, 4), ["-1.0", "-0.5", "0.0", "0.5", "1.0"]);
+        assert_eq!(nice_ticks(0.5, 1.0, 5)[1].0, 0.6);
+        assert_eq!(nice_ticks(1.0, 1.0, 5).len(), 1);
+        assert_eq!(nice_ticks(0.0, f64::NAN, 5).len(), 1);
+    }
 }

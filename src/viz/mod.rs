@@ -1,5 +1,19 @@
 //! Pictures and exports of tracking results: point splats coloured by NOCS, per-frame panels (partial input,
-//! predicted complete garment, ground truth), contact sheets, and PLY point clouds.
+//! predicted complete garment, ground truth), labelled frame pictures ([`frame_picture`]: panel titles, the frame
+//! key and its errors, a NOCS colour legend, a scale bar, one view per video fit to its ground truth), contact
+//! sheets, and PLY point clouds.
+//!
+//! Text is drawn with [`ab_glyph`] and [`imageproc`] in DejaVu Sans, embedded in the crate ([`FONT_TTF`]), so
+//! no system font is read and every picture is the same on every machine.
+
+mod frame;
+mod text;
+
+pub use frame::{
+    cloud_panel, draw_nocs_legend, draw_scale_bar, frame_picture, labelled, FrameCaption, Panel,
+    VideoView, HEADER_H, LEGEND_H, TITLE_H,
+};
+pub use text::{draw_label, font, label_width, FONT_TTF};
 
 use crate::synth::render::{self, Camera, Intrinsics};
 use crate::track::TrackedFrame;

@@ -25,7 +25,6 @@ use gaptdar::metrics::Report;
 use gaptdar::models::gaptdar::{Deformation, GaptDar, Projection};
 use gaptdar::models::load_tracker_with;
 use gaptdar::track::{track_video, TrackOptions};
-use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{json, Value};
 use std::path::PathBuf;
 
@@ -266,15 +265,15 @@ fn evaluate(
         args.exact_gt,
         args.seed,
     );
-    let bar = ProgressBar::new(videos.len() as u64);
-    bar.set_style(ProgressStyle::with_template(
-        "{prefix} [{bar:25}] {pos}/{len} videos {elapsed_precise}",
-    )?);
-    bar.set_prefix(format!(
-        "{name} {} {} noise {noise} keep {keep}",
-        root.category.slug(),
-        root.task
-    ));
+    let bar = common::progress(
+        videos.len() as u64,
+        "videos",
+        format!(
+            "{name} {} {} noise {noise} keep {keep}",
+            root.category.slug(),
+            root.task
+        ),
+    )?;
     let mut records = Vec::new();
     let mut used = 0;
     let mut first_error = None;

@@ -18,7 +18,6 @@ use common::{CategoryArg, TaskArg};
 use gaptdar::data::{Category, Task};
 use gaptdar::geom::repair::RepairOptions;
 use gaptdar::synth::{self, garment::Garment, GenConfig};
-use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 
 #[derive(Parser, Debug)]
@@ -190,10 +189,11 @@ fn try_main() -> Result<()> {
         Some(dir) => Some(gaptdar::output::OutDir::create(dir, true)?),
         None => None,
     };
-    let bar = ProgressBar::new(args.videos as u64 * args.frames as u64);
-    bar.set_style(ProgressStyle::with_template(
-        "{bar:40} {pos}/{len} frames {elapsed_precise} eta {eta}",
-    )?);
+    let bar = common::progress(
+        args.videos as u64 * args.frames as u64,
+        "frames",
+        format!("generate {category} {task}"),
+    )?;
     let start = Instant::now();
     let done = AtomicUsize::new(0);
     let mut writer = match &args.out {

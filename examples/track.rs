@@ -78,6 +78,10 @@ struct Args {
     /// Also track the video with the nn-propagation baseline and draw its curves (dashed) in errors.png.
     #[arg(long)]
     baseline: bool,
+    /// Also write a Rerun recording of the run here (open it with `rerun FILE.rrd`); needs the `rerun` feature
+    /// (`cargo run --release --features rerun --example track -- --rerun out/track.rrd`).
+    #[arg(long)]
+    rerun: Option<PathBuf>,
 }
 
 fn main() -> std::process::ExitCode {
@@ -89,6 +93,23 @@ fn try_main() -> Result<()> {
     let _trace = common::tracing(args.tracing);
     let t0 = std::time::Instant::now();
     let (category, task) = (args.category.0, args.task.0);
+    if args.rerun.is_some() && !cfg!(feature = "rerun") {
+        anyhow::bail!(
+            "--rerun needs the rerun feature: cargo run --release --features rerun --example track -- --rerun FILE.rrd"
+        );
+    }
+    if let Some(path) = &args.rerun {
+        let parent = path
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(Path::new("."));
+        anyhow::ensure!(
+            parent.is_dir(),
+            "--rerun {}: the folder {} does not exist",
+            path.display(),
+            parent.display()
+        );
+    }
     let dev = common::device(args.cpu)?;
     if args.checkpoint.is_some() && args.model.0 == ModelKind::NnPropagation {
         anyhow::bail!(
@@ -206,6 +227,24 @@ fn try_main() -> Result<()> {
         &gaptdar::plot::errors_chart(&title, &runs)?,
         &out.path().join("errors.png"),
     )?;
+    // Before the commit: the generated video lives in the output folder until then.
+    #[cfg(feature = "rerun")]
+    if let Some(path) = &args.rerun {
+        // Written beside and renamed: a failed run leaves no half recording.
+        let partial = path.with_extension("rrd.partial");
+        let written = gaptdar::viz::rerun::save_run(&partial, &run, Some(&ds)).and_then(|()| {
+            std::fs::rename(&partial, path).map_err(|e| gaptdar::Error::io(path, e))
+        });
+        if written.is_err() {
+            let _ = std::fs::remove_file(&partial);
+        }
+        written?;
+        println!(
+            "wrote the Rerun recording {} (open it with `rerun {}`)",
+            path.display(),
+            path.display()
+        );
+    }
     out.commit()?;
     println!(
         "wrote {}/{{metrics.json, errors.png, frame_*.png, contact_sheet.png, pred_*.ply}} (panels: input coloured by predicted NOCS | predicted complete garment | ground truth [| GaPT-DAR's plane view] [| GarmentNets' reconstructed surface, also surface_*.ply]) in {:.1} s",

@@ -25,7 +25,6 @@ use gaptdar::models::garmenttracking::{Config, GarmentTracking};
 use gaptdar::models::ModelKind;
 use gaptdar::track::{track_video, GtCorrespondence, TrackOptions};
 use gaptdar::train::{model_card, train, Augment, CardInfo, TrainOptions, TrainReport};
-use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
 
 #[derive(Parser)]
@@ -437,11 +436,7 @@ fn train_with_progress<M: Zoo>(
     opts: &TrainOptions,
     stage: &str,
 ) -> Result<TrainReport> {
-    let bar = ProgressBar::new(opts.steps as u64);
-    bar.set_style(
-        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} {msg}")?
-            .progress_chars("=> "),
-    );
+    let bar = common::progress(opts.steps as u64, "steps", format!("train {stage}"))?;
     let mut last_val = f32::NAN;
     let report = train(model, varmap, roots, opts, |p| {
         if let Some(v) = p.val_loss {

@@ -30,6 +30,20 @@ pub fn run(body: impl FnOnce() -> Result<()>) -> std::process::ExitCode {
 #[allow(unused_imports)]
 pub use gaptdar::output::OutDir;
 
+/// The examples' one progress-bar style (generate, train, eval): what runs, a bar, done / total in `unit`, the
+/// elapsed time, the ETA, and a message.
+pub fn progress(len: u64, unit: &str, prefix: impl Into<String>) -> Result<indicatif::ProgressBar> {
+    let bar = indicatif::ProgressBar::new(len);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(&format!(
+            "{{prefix}} [{{bar:30}}] {{pos}}/{{len}} {unit} {{elapsed_precise}} eta {{eta}} {{msg}}"
+        ))?
+        .progress_chars("=> "),
+    );
+    bar.set_prefix(prefix.into());
+    Ok(bar)
+}
+
 /// The GPU when the crate is built with CUDA and one is present (unless `cpu`), else the CPU; printed once.
 pub fn device(cpu: bool) -> Result<Device> {
     let dev = if cpu {

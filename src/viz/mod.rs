@@ -7,6 +7,8 @@
 //! no system font is read and every picture is the same on every machine.
 
 mod frame;
+#[cfg(feature = "rerun")]
+pub mod rerun;
 mod text;
 
 pub use frame::{

@@ -202,6 +202,12 @@ pub struct Config {
     /// depth").
     #[serde(default)]
     pub depth_residual: bool,
+    /// Not in the paper: a per-query head (the query's mesh-stream feature, its warped position and read-out
+    /// depth → a bounded in-plane offset, ≤ 0.1 footprint radius, and depth offset, ≤ 2 cm) after the TPS and the
+    /// depth map, so that queries can leave the smooth warp and the single-valued depth surface (folded layers);
+    /// off: the TPS and the map alone, as printed (docs/gaptdar.md, "Per-query residual").
+    #[serde(default)]
+    pub query_residual: bool,
     /// Hidden widths of the θ regressor.
     pub regressor_hidden: [usize; 2],
     /// Depth map edge (H = W).
@@ -251,6 +257,7 @@ impl Config {
             correlate_aligned: true,
             vote_svd_prior: true,
             depth_residual: true,
+            query_residual: false,
             regressor_hidden: [512, 256],
             depth_grid: 64,
             depth_channels: 64,
@@ -273,6 +280,7 @@ impl Config {
             correlate_aligned: true,
             vote_svd_prior: true,
             depth_residual: true,
+            query_residual: false,
             regressor_hidden: [128, 64],
             depth_grid: 32,
             depth_channels: 16,

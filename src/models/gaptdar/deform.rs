@@ -171,6 +171,7 @@ impl GaptDar {
         // (B, M, 2), normalised observed-plane coordinates
         let warped = self.tps.warp(&sm2, &theta)?;
         let (depth_map, depth_cm) = self.depth_map(&sw, &sw2, &warped, &fm)?;
+        let (warped, depth_cm) = self.query_offsets(&fm, warped, depth_cm)?;
         let dn = 100.0;
         let r = Tensor::from_vec(radius.clone(), (b, 1, 1), &self.device)?;
         let ab = warped.broadcast_mul(&r.broadcast_as((b, m, 1))?.contiguous()?)?;
@@ -205,6 +206,26 @@ impl GaptDar {
             planes,
             aligned: aligned.clone(),
         })
+    }
+
+    /// With `query_residual`, each query's bounded offsets added to its warped position (B, M, 2; normalised,
+    /// ≤ 0.1 of the footprint radius) and read-out depth (B, M, 1; cm, ≤ 2 cm) from its mesh-stream feature `fm`,
+    /// its position and depth (docs/gaptdar.md, "Per-query residual"); else both unchanged.
+    fn query_offsets(
+        &self,
+        fm: &Tensor,
+        warped: Tensor,
+        depth_cm: Tensor,
+    ) -> Result<(Tensor, Tensor)> {
+        let Some(head) = &self.query_head else {
+            return Ok((warped, depth_cm));
+        };
+        let x = Tensor::cat(&[fm, &warped, &(&depth_cm / 10.0)?], 2)?;
+        let d = head.forward(&x)?.tanh()?;
+        Ok((
+            (&warped + (d.narrow(2, 0, 2)? * 0.1)?)?,
+            (&depth_cm + (d.narrow(2, 2, 1)? * 2.0)?)?,
+        ))
     }
 
     /// §4.3: the 2D PointNet features of both projections (`sw2`, `sm2`: normalised plane coordinates), their
@@ -406,6 +427,72 @@ mod tests {
                 assert!(row[3..].iter().all(|x| x.abs() < 1e-6), "{row:?}");
             }
         }
+    }
+
+    #[test]
+    fn query_residual_starts_at_zero_and_is_bounded() {
+        let vm = VarMap::new();
+        let mut cfg = Config::tiny();
+        cfg.query_residual = true;
+        let model =
+            GaptDar::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+        let dev = Device::Cpu;
+        let m = 40;
+        let c = cfg.pointnet2d[1];
+        let fm = Tensor::randn(0f32, 1.0, (1, m, c), &dev).unwrap();
+        let warped = Tensor::rand(-0.9f32, 0.9, (1, m, 2), &dev).unwrap();
+        let depth = Tensor::rand(-5f32, 5.0, (1, m, 1), &dev).unwrap();
+        let max_diff = |a: &Tensor, b: &Tensor| -> f32 {
+            (a - b)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar()
+                .unwrap()
+        };
+        // The last layer starts at zero: the TPS and the map alone.
+        let (w0, d0) = model
+            .query_offsets(&fm, warped.clone(), depth.clone())
+            .unwrap();
+        assert_eq!(max_diff(&w0, &warped), 0.0);
+        assert_eq!(max_diff(&d0, &depth), 0.0);
+        // A saturated head moves each query by the bounds exactly, never more.
+        let vars = vm.data().lock().unwrap();
+        vars["query_head.layers.2.bias"]
+            .set(&Tensor::new(&[1e3f32, -1e3, 1e3], &dev).unwrap())
+            .unwrap();
+        drop(vars);
+        let (w1, d1) = model
+            .query_offsets(&fm, warped.clone(), depth.clone())
+            .unwrap();
+        let dw: Vec<Vec<f32>> = (&w1 - &warped)
+            .unwrap()
+            .squeeze(0)
+            .unwrap()
+            .to_vec2()
+            .unwrap();
+        let dd: Vec<Vec<f32>> = (&d1 - &depth)
+            .unwrap()
+            .squeeze(0)
+            .unwrap()
+            .to_vec2()
+            .unwrap();
+        for (a, d) in dw.iter().zip(&dd) {
+            assert!(
+                (a[0] - 0.1).abs() < 1e-5 && (a[1] + 0.1).abs() < 1e-5,
+                "{a:?}"
+            );
+            assert!((d[0] - 2.0).abs() < 1e-4, "{d:?}");
+        }
+        // Without the switch there is no head (old checkpoints load as they were trained).
+        let plain = model_plain(&vm);
+        assert!(plain.query_head.is_none());
+    }
+
+    fn model_plain(vm: &VarMap) -> GaptDar {
+        model(false, false, vm)
     }
 
     #[test]

@@ -110,13 +110,14 @@ pub struct GaptDar {
     tps: Tps,
     depth: DepthNet,
     direct: PlainMlp,
+    query_head: Option<PlainMlp>,
     device: Device,
 }
 
 impl GaptDar {
     /// Builds the network; tensor names `predictor.*`, `refiner.*` (the fusion stage, as GarmentTracking's),
     /// `vote_observed.*`, `vote_mesh.*`, `pointnet_observed.*`, `pointnet_mesh.*`, `regressor.*`, `depth.*`,
-    /// `direct.*`.
+    /// `direct.*` (and `query_head.*` with `query_residual`).
     pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
         cfg.check()?;
         let f = cfg.fusion.feature_dim;
@@ -147,6 +148,11 @@ impl GaptDar {
             // splatted channels: observed depth mean and density, warped-query features and density
             depth: DepthNet::new(2 + c2 + 1, cfg.depth_channels, vb.pp("depth"))?,
             direct: PlainMlp::new(&[6 + f, r1, r2, 3], true, vb.pp("direct"))?,
+            // [mesh-stream feature, warped (a, b), depth / 10 cm] → (Δa, Δb, Δd) before the bounds
+            query_head: cfg
+                .query_residual
+                .then(|| PlainMlp::new(&[c2 + 3, r2, r2, 3], true, vb.pp("query_head")))
+                .transpose()?,
             device: vb.device().clone(),
         })
     }

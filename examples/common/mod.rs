@@ -11,6 +11,11 @@ use gaptdar::data::{Category, Task};
 use gaptdar::models::ModelKind;
 use std::sync::LazyLock;
 
+/// mimalloc for every example: candle allocates a fresh buffer per op, and glibc's malloc hands large ones back to
+/// the kernel, which zeroes new pages on the next (docs/benchmarks.md, "First profile for issue 16").
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 /// Runs an example's body. On error: one line `error: <what failed>: <cause>: …` on stderr (the whole cause chain,
 /// no backtrace — set `GAPTDAR_BACKTRACE=1` for one) and exit code 1. `RUST_BACKTRACE` alone does not turn user
 /// errors into backtraces (anyhow would print one whenever it is set); panics still honour it.

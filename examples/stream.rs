@@ -17,7 +17,7 @@ use common::ModelArg;
 use gaptdar::data::depth_folder::DepthFolder;
 use gaptdar::data::sample::{sample_points, SurfaceSamples};
 use gaptdar::data::Category;
-use gaptdar::models::{load_tracker_with, ModelKind};
+use gaptdar::models::load_tracker_with;
 use gaptdar::track::TrackingSession;
 use gaptdar::viz;
 use std::path::PathBuf;
@@ -67,14 +67,7 @@ fn try_main() -> Result<()> {
         folder.len()
     );
     let dev = common::device(args.cpu)?;
-    if args.checkpoint.is_some() && args.model.0 == ModelKind::NnPropagation {
-        anyhow::bail!("--model nn-propagation has no checkpoint; leave out --checkpoint");
-    }
-    let name = match (&args.checkpoint, args.model.0) {
-        (Some(c), _) => c.clone(),
-        (None, ModelKind::NnPropagation) => ModelKind::NnPropagation.name().into(),
-        (None, m) => format!("{m}-{}", category.slug()),
-    };
+    let name = common::checkpoint_name(args.model.0, args.checkpoint.as_deref(), category)?;
     let mut model = load_tracker_with(&name, &dev, &serde_json::Value::Null)
         .with_context(|| format!("loading {name}"))?;
     eprintln!("model: {} ({name})", model.name());

@@ -111,16 +111,7 @@ fn try_main() -> Result<()> {
         );
     }
     let dev = common::device(args.cpu)?;
-    if args.checkpoint.is_some() && args.model.0 == ModelKind::NnPropagation {
-        anyhow::bail!(
-            "--model nn-propagation has no checkpoint; leave out --checkpoint (or name the model)"
-        );
-    }
-    let name = match (&args.checkpoint, args.model.0) {
-        (Some(c), _) => c.clone(),
-        (None, ModelKind::NnPropagation) => ModelKind::NnPropagation.name().into(),
-        (None, m) => format!("{m}-{}", category.slug()),
-    };
+    let name = common::checkpoint_name(args.model.0, args.checkpoint.as_deref(), category)?;
     let overrides = common::inference_overrides(args.inference.as_deref())?;
     let mut model = load_tracker_with(&name, &dev, &overrides).with_context(|| {
         format!(

@@ -35,6 +35,23 @@ pub fn run(body: impl FnOnce() -> Result<()>) -> std::process::ExitCode {
 #[allow(unused_imports)]
 pub use gaptdar::output::OutDir;
 
+/// The checkpoint `--model` and `--checkpoint` name: the given one, or `<model>-<category>` (the bundled
+/// checkpoint), or the baseline's name; a checkpoint for the non-learned baseline is refused.
+pub fn checkpoint_name(
+    model: ModelKind,
+    checkpoint: Option<&str>,
+    category: Category,
+) -> Result<String> {
+    Ok(match (checkpoint, model) {
+        (Some(_), ModelKind::NnPropagation) => anyhow::bail!(
+            "--model nn-propagation has no checkpoint; leave out --checkpoint (or name the model)"
+        ),
+        (Some(c), _) => c.to_string(),
+        (None, ModelKind::NnPropagation) => ModelKind::NnPropagation.name().into(),
+        (None, m) => format!("{m}-{}", category.slug()),
+    })
+}
+
 /// The examples' one progress-bar style (generate, train, eval): what runs, a bar, done / total in `unit`, the
 /// elapsed time, the ETA, and a message.
 pub fn progress(len: u64, unit: &str, prefix: impl Into<String>) -> Result<indicatif::ProgressBar> {

@@ -15,7 +15,7 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::geom::depth::{depth_from_u16, depth_to_points, CameraPose, Pinhole};
+use crate::geom::depth::{depth_from_u16, depth_to_pixel_points, CameraPose, Pinhole};
 use crate::{Error, Result};
 
 /// The `format` of a depth folder this crate reads.
@@ -192,7 +192,7 @@ impl DepthFolder {
                 has_nocs = false;
                 None
             };
-            let pts = depth_to_points(
+            let pts = depth_to_pixel_points(
                 &depth,
                 cam.width,
                 cam.height,
@@ -200,28 +200,15 @@ impl DepthFolder {
                 Some(&mask),
                 Some(&cam.pose),
             )?;
-            // The pixels depth_to_points kept, in its order: a reading and the mask.
-            let kept =
-                (0..depth.len()).filter(|&p| depth[p].is_finite() && depth[p] > 0.0 && mask[p]);
-            let before = out.rgb.len();
-            for p in kept {
-                let c = color.as_raw();
+            let (c, n) = (color.as_raw(), nocs.as_ref().map(|n| n.as_raw()));
+            for (p, point) in pts {
+                out.points.push(point);
                 out.rgb
                     .push([0, 1, 2].map(|j| f32::from(c[3 * p + j]) / 255.0));
-                if let Some(n) = &nocs {
-                    let n = n.as_raw();
+                if let Some(n) = n {
                     nocs_all.push([0, 1, 2].map(|j| f32::from(n[3 * p + j]) / 65535.0));
                 }
             }
-            if out.rgb.len() - before != pts.len() {
-                return Err(Error::invalid(format!(
-                    "{}: back-projection kept {} pixels, the mask {}",
-                    depth_path.display(),
-                    pts.len(),
-                    out.rgb.len() - before
-                )));
-            }
-            out.points.extend(pts);
         }
         if has_nocs {
             out.nocs = Some(nocs_all);

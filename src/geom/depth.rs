@@ -62,6 +62,22 @@ pub fn depth_to_points(
     mask: Option<&[bool]>,
     pose: Option<&CameraPose>,
 ) -> Result<Vec<[f32; 3]>> {
+    Ok(depth_to_pixel_points(depth, width, height, k, mask, pose)?
+        .into_iter()
+        .map(|(_, p)| p)
+        .collect())
+}
+
+/// [`depth_to_points`] with each point's pixel index (row-major), for reading the pixel's colour or labels from
+/// images aligned with the depth.
+pub fn depth_to_pixel_points(
+    depth: &[f32],
+    width: usize,
+    height: usize,
+    k: &Pinhole,
+    mask: Option<&[bool]>,
+    pose: Option<&CameraPose>,
+) -> Result<Vec<(usize, [f32; 3])>> {
     if depth.len() != width * height {
         return Err(Error::invalid(format!(
             "depth image: {} values for {width}×{height} pixels",
@@ -88,7 +104,7 @@ pub fn depth_to_points(
         }
         let (i, j) = ((p % width) as f32 + 0.5, (p / width) as f32 + 0.5);
         let c = [(i - k.cx) * z / k.fx, (j - k.cy) * z / k.fy, z];
-        out.push(pose.map_or(c, |pose| pose.to_world(c)));
+        out.push((p, pose.map_or(c, |pose| pose.to_world(c))));
     }
     Ok(out)
 }

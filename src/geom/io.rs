@@ -132,6 +132,9 @@ impl Scalar {
             _ => return None,
         })
     }
+    fn is_integer(self) -> bool {
+        !matches!(self, Scalar::F32 | Scalar::F64)
+    }
     fn size(self) -> usize {
         match self {
             Scalar::I8 | Scalar::U8 => 1,
@@ -159,12 +162,6 @@ struct PlyBody<'a, R: BufRead> {
     reader: &'a mut R,
     format: PlyFormat,
     tokens: std::vec::IntoIter<String>,
-}
-
-impl Scalar {
-    fn is_integer(self) -> bool {
-        !matches!(self, Scalar::F32 | Scalar::F64)
-    }
 }
 
 impl<R: BufRead> PlyBody<'_, R> {

@@ -396,13 +396,21 @@ fn render_framed(
     let (Some(first), Some(last)) = (frames.first(), frames.last()) else {
         return Err(Error::invalid("simulation recorded no frames"));
     };
-    // Look at the centre of the AABB over the first and last frames (VR-Garment's replay does the same).
-    let mut both = first.verts.clone();
-    both.extend_from_slice(&last.verts);
-    if all_frames {
-        both.extend(frames.iter().flat_map(|f| f.verts.iter().copied()));
-    }
-    let bb = geom::aabb(&both).ok_or_else(|| Error::invalid("empty garment"))?;
+    // Look at the centre of the AABB over the first and last frames (VR-Garment's replay does the same), or over
+    // every frame.
+    let framed: Vec<[f32; 3]> = if all_frames {
+        frames
+            .iter()
+            .flat_map(|f| f.verts.iter().copied())
+            .collect()
+    } else {
+        [&first.verts, &last.verts]
+            .into_iter()
+            .flatten()
+            .copied()
+            .collect()
+    };
+    let bb = geom::aabb(&framed).ok_or_else(|| Error::invalid("empty garment"))?;
     let centre = [0, 1, 2].map(|k| 0.5 * (bb[0][k] + bb[1][k]));
     let cameras = camera_rig(&cfg.camera, centre, rng);
     let jitter: [f32; 3] = [

@@ -39,15 +39,10 @@ fn nocs_rgb(n: [f32; 3], shade: f32) -> Rgb<u8> {
     Rgb(n.map(|c| (c.clamp(0.0, 1.0) * shade * 255.0) as u8))
 }
 
-/// Writes a contact sheet of up to `max_frames` evenly spaced frames of `video` to `path`: one row per frame,
-/// the partial cloud on the left, the mesh on the right.
-pub fn contact_sheet(video: &SynthVideo, path: &Path, max_frames: usize) -> Result<()> {
-    if video.frames.is_empty() {
-        return Err(Error::invalid("video has no frames"));
-    }
-    let n = video.frames.len();
-    let rows = max_frames.clamp(1, n);
-    let picks: Vec<usize> = (0..rows)
+/// `count` (clamped to 1..=n) indices evenly spread over 0..n (n ≥ 1), first and last included: a contact sheet's rows.
+pub fn evenly_spaced(n: usize, count: usize) -> Vec<usize> {
+    let rows = count.clamp(1, n.max(1));
+    (0..rows)
         .map(|r| {
             if rows == 1 {
                 0
@@ -55,7 +50,18 @@ pub fn contact_sheet(video: &SynthVideo, path: &Path, max_frames: usize) -> Resu
                 r * (n - 1) / (rows - 1)
             }
         })
-        .collect();
+        .collect()
+}
+
+/// Writes a contact sheet of up to `max_frames` evenly spaced frames of `video` to `path`: one row per frame,
+/// the partial cloud on the left, the mesh on the right.
+pub fn contact_sheet(video: &SynthVideo, path: &Path, max_frames: usize) -> Result<()> {
+    if video.frames.is_empty() {
+        return Err(Error::invalid("video has no frames"));
+    }
+    let n = video.frames.len();
+    let picks = evenly_spaced(n, max_frames);
+    let rows = picks.len();
     let mut img = RgbImage::from_pixel(
         (2 * CELL_W) as u32,
         (rows * CELL_H) as u32,

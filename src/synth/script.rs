@@ -511,11 +511,8 @@ pub fn fold(s: &mut Session, rng: &mut ChaCha8Rng, duration: f32) {
             max_dist = max_dist.max(((q[0] - w[0]).powi(2) + (q[1] - w[2]).powi(2)).sqrt());
             targets.push((hand, [q[0], ty, q[1]]));
         }
-        let lift = (0.5 * max_dist).clamp(0.05, 0.25) * rng.random_range(0.8..1.2);
         s.folds.push(grasped);
-        s.move_hands(&targets, 0.7 * per, lift);
-        s.release_all();
-        s.run(0.3 * per);
+        carry_and_release(s, rng, &targets, max_dist, per);
     }
     s.finish();
 }
@@ -544,11 +541,23 @@ fn unfold(s: &mut Session, rng: &mut ChaCha8Rng, duration: f32) {
             max_dist = max_dist.max(((from[0] - w[0]).powi(2) + (from[2] - w[2]).powi(2)).sqrt());
             targets.push((hand, [w[0], table + t + 0.01, w[2]]));
         }
-        let lift = (0.5 * max_dist).clamp(0.05, 0.25) * rng.random_range(0.8..1.2);
-        s.move_hands(&targets, 0.7 * per, lift);
-        s.release_all();
-        s.run(0.3 * per);
+        carry_and_release(s, rng, &targets, max_dist, per);
     }
+}
+
+/// One fold's (or unfold's) motion in `per` seconds: the held hands carry to `targets` along an arc lifted by half
+/// the longest travel `max_dist` (5–25 cm, × U(0.8, 1.2)) in 70 % of the time, let go, and the cloth settles.
+fn carry_and_release(
+    s: &mut Session,
+    rng: &mut ChaCha8Rng,
+    targets: &[(usize, [f32; 3])],
+    max_dist: f32,
+    per: f32,
+) {
+    let lift = (0.5 * max_dist).clamp(0.05, 0.25) * rng.random_range(0.8..1.2);
+    s.move_hands(targets, 0.7 * per, lift);
+    s.release_all();
+    s.run(0.3 * per);
 }
 
 /// The flattening script: drop, then crumple by lifting and lowering a random point twice (unrecorded), then

@@ -38,24 +38,9 @@ impl VideoView {
     /// them, evenly strided, are checked to be inside the panel); non-finite points are ignored, and no finite
     /// point is an error.
     pub fn fit(gt_points: &[[f32; 3]]) -> Result<VideoView> {
-        let finite: Vec<[f32; 3]> = gt_points
-            .iter()
-            .copied()
-            .filter(|p| p.iter().all(|x| x.is_finite()))
-            .collect();
-        if finite.is_empty() {
-            return Err(Error::invalid(
-                "no finite ground-truth points to fit a view to",
-            ));
-        }
-        let mut lo = [f32::INFINITY; 3];
-        let mut hi = [f32::NEG_INFINITY; 3];
-        for p in &finite {
-            for k in 0..3 {
-                lo[k] = lo[k].min(p[k]);
-                hi[k] = hi[k].max(p[k]);
-            }
-        }
+        let finite = super::finite_points(gt_points);
+        let [lo, hi] = crate::geom::aabb(&finite)
+            .ok_or_else(|| Error::invalid("no finite ground-truth points to fit a view to"))?;
         let c = [0, 1, 2].map(|k| 0.5 * (lo[k] + hi[k]));
         let stride = finite.len().div_ceil(20_000);
         let checked: Vec<[f32; 3]> = finite.iter().step_by(stride).copied().collect();

@@ -34,13 +34,18 @@ pub fn nocs_color(n: [f32; 3]) -> [u8; 3] {
     n.map(|c| (c.clamp(0.0, 1.0) * 255.0).round() as u8)
 }
 
-/// A camera 1.1 m from the centre of `points`, 55° down, looking at it (+Z side), for every panel of a video.
-pub fn overview_camera(points: &[[f32; 3]]) -> Result<Camera> {
-    let finite: Vec<[f32; 3]> = points
+/// The points whose three coordinates are finite.
+fn finite_points(points: &[[f32; 3]]) -> Vec<[f32; 3]> {
+    points
         .iter()
         .copied()
         .filter(|p| p.iter().all(|x| x.is_finite()))
-        .collect();
+        .collect()
+}
+
+/// A camera 1.1 m from the centre of `points`, 55° down, looking at it (+Z side), for every panel of a video.
+pub fn overview_camera(points: &[[f32; 3]]) -> Result<Camera> {
+    let finite = finite_points(points);
     if finite.is_empty() {
         return Err(Error::invalid("no finite points to frame"));
     }
@@ -193,16 +198,8 @@ pub fn contact_sheet(images: &[RgbImage], max_rows: usize) -> Result<RgbImage> {
         .first()
         .ok_or_else(|| Error::invalid("contact sheet of no images"))?;
     let n = images.len();
-    let rows = max_rows.clamp(1, n);
-    let picks: Vec<usize> = (0..rows)
-        .map(|r| {
-            if rows == 1 {
-                0
-            } else {
-                r * (n - 1) / (rows - 1)
-            }
-        })
-        .collect();
+    let picks = crate::synth::preview::evenly_spaced(n, max_rows);
+    let rows = picks.len();
     let mut sheet = RgbImage::from_pixel(
         first.width(),
         first.height() * rows as u32,

@@ -27,6 +27,13 @@ fn colours(nocs: &[[f32; 3]]) -> Vec<rerun::Color> {
         .collect()
 }
 
+/// A triangle mesh coloured by its vertices' NOCS.
+fn mesh(verts: &[[f32; 3]], faces: &[[u32; 3]], nocs: &[[f32; 3]]) -> rerun::Mesh3D {
+    rerun::Mesh3D::new(verts.iter().copied())
+        .with_triangle_indices(faces.iter().map(|f| rerun::TriangleIndices(f.into())))
+        .with_vertex_colors(colours(nocs))
+}
+
 fn err(e: impl std::fmt::Display) -> Error {
     Error::Plot(format!("rerun: {e}"))
 }
@@ -72,14 +79,7 @@ pub fn log_run(rec: &RecordingStream, run: &TrackRun, ds: Option<&Dataset>) -> R
             let gt = ds.read_frame(i)?;
             rec.log(
                 "world/ground_truth/mesh",
-                &rerun::Mesh3D::new(gt.mesh.verts.iter().copied())
-                    .with_triangle_indices(
-                        gt.mesh
-                            .faces
-                            .iter()
-                            .map(|f| rerun::TriangleIndices(f.into())),
-                    )
-                    .with_vertex_colors(colours(&gt.mesh.nocs_verts)),
+                &mesh(&gt.mesh.verts, &gt.mesh.faces, &gt.mesh.nocs_verts),
             )
             .map_err(err)?;
         }
@@ -106,13 +106,8 @@ pub fn log_run(rec: &RecordingStream, run: &TrackRun, ds: Option<&Dataset>) -> R
             }
         }
         if let Some(s) = &pred.surface {
-            rec.log(
-                "world/surface",
-                &rerun::Mesh3D::new(s.verts.iter().copied())
-                    .with_triangle_indices(s.faces.iter().map(|f| rerun::TriangleIndices(f.into())))
-                    .with_vertex_colors(colours(&s.nocs)),
-            )
-            .map_err(err)?;
+            rec.log("world/surface", &mesh(&s.verts, &s.faces, &s.nocs))
+                .map_err(err)?;
         }
         let scalar = |name: &str, v: f64| {
             rec.log(format!("metrics/{name}"), &rerun::Scalars::single(v))

@@ -385,6 +385,17 @@ mod tests {
         GaptDar::new(&cfg, VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu)).unwrap()
     }
 
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar()
+            .unwrap()
+    }
+
     fn cloud(n: usize, tilt: f32, seed: f32) -> Vec<[f32; 3]> {
         // points on the plane y = tilt·x (+ a little deterministic noise off it)
         (0..n)
@@ -434,7 +445,7 @@ mod tests {
         let vm = VarMap::new();
         let mut cfg = Config::tiny();
         cfg.query_residual = true;
-        let model =
+        let net =
             GaptDar::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
         let dev = Device::Cpu;
         let m = 40;
@@ -442,29 +453,19 @@ mod tests {
         let fm = Tensor::randn(0f32, 1.0, (1, m, c), &dev).unwrap();
         let warped = Tensor::rand(-0.9f32, 0.9, (1, m, 2), &dev).unwrap();
         let depth = Tensor::rand(-5f32, 5.0, (1, m, 1), &dev).unwrap();
-        let max_diff = |a: &Tensor, b: &Tensor| -> f32 {
-            (a - b)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar()
-                .unwrap()
-        };
         // The last layer starts at zero: the TPS and the map alone.
-        let (w0, d0) = model
+        let (w0, d0) = net
             .query_offsets(&fm, warped.clone(), depth.clone())
             .unwrap();
-        assert_eq!(max_diff(&w0, &warped), 0.0);
-        assert_eq!(max_diff(&d0, &depth), 0.0);
+        assert_eq!(max_abs_diff(&w0, &warped), 0.0);
+        assert_eq!(max_abs_diff(&d0, &depth), 0.0);
         // A saturated head moves each query by the bounds exactly, never more.
         let vars = vm.data().lock().unwrap();
         vars["query_head.layers.2.bias"]
             .set(&Tensor::new(&[1e3f32, -1e3, 1e3], &dev).unwrap())
             .unwrap();
         drop(vars);
-        let (w1, d1) = model
+        let (w1, d1) = net
             .query_offsets(&fm, warped.clone(), depth.clone())
             .unwrap();
         let dw: Vec<Vec<f32>> = (&w1 - &warped)
@@ -487,12 +488,8 @@ mod tests {
             assert!((d[0] - 2.0).abs() < 1e-4, "{d:?}");
         }
         // Without the switch there is no head (old checkpoints load as they were trained).
-        let plain = model_plain(&vm);
+        let plain = model(false, false, &vm);
         assert!(plain.query_head.is_none());
-    }
-
-    fn model_plain(vm: &VarMap) -> GaptDar {
-        model(false, false, vm)
     }
 
     #[test]
@@ -523,14 +520,7 @@ mod tests {
             .mean(1e-3)
             .unwrap();
         let want = mean.narrow(1, 0, 1).unwrap();
-        let diff = ((map_b - map_a).unwrap() - &want)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = max_abs_diff(&(map_b - map_a).unwrap(), &want);
         assert!(diff < 1e-4, "{diff}");
         // and the observed depth is not zero (the comparison is not vacuous)
         assert!(

@@ -518,3 +518,32 @@ fn batched_pointnet2_equals_per_cloud_runs_and_has_fd_gradients() {
     // Bad cloud sizes are typed errors.
     assert!(net.forward_t(&xa, &pa, &[30], false).is_err());
 }
+
+#[test]
+fn chamfer_distance_matches_the_metric_and_finite_differences() {
+    use gaptdar::nn::chamfer::chamfer_distance;
+    // Value: against the metric's own loop on two sets of different sizes, per batch element.
+    let (a0, b0, a1, b1) = (pts(11, 40), pts(12, 25), pts(13, 40), pts(14, 25));
+    let t = |v: Vec<&Vec<[f32; 3]>>| {
+        let n = v[0].len();
+        let flat: Vec<f32> = v.iter().flat_map(|s| s.iter().flatten().copied()).collect();
+        Tensor::from_vec(flat, (v.len(), n, 3), &Device::Cpu).unwrap()
+    };
+    let got = chamfer_distance(&t(vec![&a0, &a1]), &t(vec![&b0, &b1]))
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap() as f64;
+    let want = 0.5
+        * (gaptdar::metrics::d_chamfer(&a0, &b0).unwrap()
+            + gaptdar::metrics::d_chamfer(&a1, &b1).unwrap());
+    assert!((got - want).abs() < 1e-6, "chamfer {got} vs metric {want}");
+    // Gradient: f64 central differences w.r.t. both sets (random points: no ties within ±1e-6).
+    let mut r = rng(15);
+    let p = candle_core::Var::from_tensor(&rand_t(&mut r, &[2, 9, 3], DType::F64)).unwrap();
+    let g = candle_core::Var::from_tensor(&rand_t(&mut r, &[2, 6, 3], DType::F64)).unwrap();
+    let f = || chamfer_distance(p.as_tensor(), g.as_tensor()).unwrap();
+    let worst = grad_check(&[p.clone(), g.clone()], &f, 54, 16);
+    assert!(worst < 1e-4, "chamfer gradient rel. error {worst}");
+    // Shapes are checked.
+    assert!(chamfer_distance(&t(vec![&a0]), &t(vec![&b0, &b1])).is_err());
+}

@@ -54,6 +54,10 @@ pub struct LossWeights {
     pub depth_consistency: f64,
     /// λ_g of eq. (7).
     pub depth_gradient: f64,
+    /// Symmetric Chamfer distance (metres) of the predicted query positions to their GT positions; not in the
+    /// paper (docs/gaptdar.md, "Chamfer term"). 0 (absent in older `training.json`) = off.
+    #[serde(default)]
+    pub chamfer: f64,
 }
 
 /// How a GaPT-DAR checkpoint tracks (inference options; `config.json`'s `"inference"`): the fusion stage's
@@ -69,6 +73,11 @@ pub struct InferenceOptions {
     /// How the queries reach task space.
     #[serde(default = "tps2d")]
     pub deformation: Deformation,
+    /// Iterations of the coverage fit of θ after the regressor (docs/gaptdar.md, "Coverage fit"): each observed
+    /// point pulls its nearest warped query onto itself in the plane, θ refitted by the regularised TPS fit. 0
+    /// (absent in older configs) = the regressed θ, as printed.
+    #[serde(default)]
+    pub coverage_iters: u32,
 }
 
 fn voting() -> Projection {
@@ -90,6 +99,7 @@ impl Default for InferenceOptions {
             decoding: NocsDecoding::default(),
             projection: voting(),
             deformation: tps2d(),
+            coverage_iters: 0,
         }
     }
 }
@@ -243,6 +253,10 @@ impl ModelConfig for Config {
     }
 }
 
+/// Both presets' coverage-fit iterations (docs/gaptdar.md, "Coverage fit": 3, 5, 6 and 10 measured on the val
+/// split; D_chamf gains flatten after 5 while flattening D_corr slowly rises).
+const COVERAGE_ITERS: u32 = 5;
+
 impl Config {
     /// The paper's sizes on GarmentTracking's released fusion stage.
     pub fn paper() -> Self {
@@ -261,7 +275,10 @@ impl Config {
             regressor_hidden: [512, 256],
             depth_grid: 64,
             depth_channels: 64,
-            inference: InferenceOptions::default(),
+            inference: InferenceOptions {
+                coverage_iters: COVERAGE_ITERS,
+                ..InferenceOptions::default()
+            },
             training: TrainingSettings::paper(),
         }
     }
@@ -286,6 +303,7 @@ impl Config {
             depth_channels: 16,
             inference: InferenceOptions {
                 decoding: NocsDecoding::tracking(),
+                coverage_iters: COVERAGE_ITERS,
                 ..InferenceOptions::default()
             },
             training: TrainingSettings::tiny(),
@@ -337,6 +355,7 @@ impl LossWeights {
             deformation: 10.0,
             depth_consistency: 1.0,
             depth_gradient: 1.0,
+            chamfer: 0.0,
         }
     }
 }

@@ -19,6 +19,11 @@ use crate::Result;
 /// ≈ 5 % of a spread-out set's `Σ x xᵀ` (normalised coordinates, variance ≈ 0.2), decisive only for a collapsed one.
 const AFFINE_RIDGE: f64 = 0.01;
 
+/// A warped query this far (metres, in the plane) from every observed point lies outside the observed footprint,
+/// and the coverage fit pulls it onto its nearest observed point: about the spacing of a 1000-point sample of a
+/// Shirt (docs/gaptdar.md, "Coverage fit"; 1, 2 and 3 cm measured on the val split).
+const COVERAGE_OUTSIDE_M: f32 = 0.02;
+
 impl GaptDar {
     // -- §4.2 voting-based projection ---------------------------------------------------------------------------
 
@@ -168,6 +173,11 @@ impl GaptDar {
             None
         };
         let (theta, fm) = self.tps_theta(&sw2, &sm2, point_nocs, queries, spn.as_ref(), train)?;
+        let theta = match self.cfg.inference.coverage_iters {
+            0 => theta,
+            _ if train => theta,
+            iters => self.coverage_fit(&sw2, &sm2, theta, iters, &radius)?,
+        };
         // (B, M, 2), normalised observed-plane coordinates
         let warped = self.tps.warp(&sm2, &theta)?;
         let (depth_map, depth_cm) = self.depth_map(&sw, &sw2, &warped, &fm)?;
@@ -267,6 +277,61 @@ impl GaptDar {
             theta = (theta + t0)?;
         }
         Ok((theta, fm))
+    }
+
+    /// The coverage fit (inference only; docs/gaptdar.md, "Coverage fit"): `iters` times, every observed point
+    /// (`sw2`, normalised observed-plane coordinates) is paired with the query whose warp is nearest to it, and
+    /// every query warped farther than [`COVERAGE_OUTSIDE_M`] from all observed points with its nearest observed
+    /// point; θ is refitted per element to map those queries' mesh-plane positions (`sm2`) onto their partners,
+    /// pulled towards the current θ by the start's ridge. The regressed warp leaves parts of the observed footprint
+    /// without a query and puts others outside it (D_chamf's two directions); the smooth TPS carries the
+    /// occluded queries along. `radius` converts metres to each element's normalised coordinates.
+    fn coverage_fit(
+        &self,
+        sw2: &Tensor,
+        sm2: &Tensor,
+        theta: Tensor,
+        iters: u32,
+        radius: &[f32],
+    ) -> Result<Tensor> {
+        let (b, n, _) = sw2.dims3()?;
+        let m = sm2.dim(1)?;
+        let g2 = self.cfg.tps_grid * self.cfg.tps_grid;
+        let ridge = f64::from(self.cfg.tps_fit_ridge).max(1e-3);
+        let (observed, mesh) = (to_rows2(sw2)?, to_rows2(sm2)?);
+        let nearest = |set: &[[f32; 2]], q: &[f32; 2]| -> (usize, f32) {
+            set.iter()
+                .enumerate()
+                .map(|(k, p)| (k, (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)))
+                .fold((0, f32::MAX), |best, c| if c.1 < best.1 { c } else { best })
+        };
+        let mut theta = theta.detach().flatten_all()?.to_vec1::<f32>()?;
+        for _ in 0..iters {
+            let warped = to_rows2(
+                &self
+                    .tps
+                    .warp(sm2, &Tensor::from_slice(&theta, (b, g2, 2), &self.device)?)?,
+            )?;
+            let mut next = Vec::with_capacity(theta.len());
+            for i in 0..b {
+                let (w, obs) = (&warped[i * m..(i + 1) * m], &observed[i * n..(i + 1) * n]);
+                let mesh = &mesh[i * m..(i + 1) * m];
+                let (mut from, mut to): (Vec<[f32; 2]>, Vec<[f32; 2]>) =
+                    obs.iter().map(|o| (mesh[nearest(w, o).0], *o)).unzip();
+                let outside = (COVERAGE_OUTSIDE_M / radius[i]).powi(2);
+                for (k, q) in w.iter().enumerate() {
+                    let (j, d2) = nearest(obs, q);
+                    if d2 > outside {
+                        from.push(mesh[k]);
+                        to.push(obs[j]);
+                    }
+                }
+                let prior = &theta[i * g2 * 2..(i + 1) * g2 * 2];
+                next.extend(self.tps.fit_theta(&from, &to, 1, prior, ridge)?);
+            }
+            theta = next;
+        }
+        Ok(Tensor::from_vec(theta, (b, g2, 2), &self.device)?)
     }
 
     /// θ's start (B, g², 2): the observed points' NOCS, pre-aligned and projected on the mesh plane (`spn`), pair
@@ -372,165 +437,5 @@ pub(super) fn apply_fits(
 }
 
 #[cfg(test)]
-mod tests {
-    //! The two residual switches against the plain computation on the same weights.
-    use super::*;
-    use crate::models::gaptdar::Config;
-    use candle_nn::{VarBuilder, VarMap};
-
-    fn model(svd_prior: bool, residual: bool, vm: &VarMap) -> GaptDar {
-        let mut cfg = Config::tiny();
-        cfg.vote_svd_prior = svd_prior;
-        cfg.depth_residual = residual;
-        GaptDar::new(&cfg, VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu)).unwrap()
-    }
-
-    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar()
-            .unwrap()
-    }
-
-    fn cloud(n: usize, tilt: f32, seed: f32) -> Vec<[f32; 3]> {
-        // points on the plane y = tilt·x (+ a little deterministic noise off it)
-        (0..n)
-            .map(|i| {
-                let (x, z) = (
-                    ((i as f32 * 0.37 + seed).sin()) * 0.3,
-                    ((i as f32 * 0.73).cos()) * 0.2,
-                );
-                [x, tilt * x + 0.002 * (i as f32).sin(), z]
-            })
-            .collect()
-    }
-
-    #[test]
-    fn svd_prior_adds_each_streams_svd_normal_to_the_normal_votes_only() {
-        let vm = VarMap::new();
-        let (plain, prior) = (model(false, false, &vm), model(true, false, &vm));
-        let dev = Device::Cpu;
-        let (n, m) = (64, 48);
-        let f = plain.cfg.fusion.feature_dim;
-        let features = Tensor::randn(0f32, 1.0, (1, n, f), &dev).unwrap();
-        let (pts, mesh) = (cloud(n, 0.5, 0.1), cloud(m, -0.2, 0.7));
-        let pos2 = rows(&pts, 1, &dev).unwrap();
-        let aligned = rows(&mesh, 1, &dev).unwrap();
-        let queries = Tensor::rand(0f32, 1.0, (1, m, 3), &dev).unwrap();
-        let a = plain
-            .votes(&features, &pos2, &aligned, &queries, false)
-            .unwrap();
-        let b = prior
-            .votes(&features, &pos2, &aligned, &queries, false)
-            .unwrap();
-        for ((va, vb), p) in [(&a.0, &b.0, &pts), (&a.1, &b.1, &mesh)].map(|(x, y, p)| ((x, y), p))
-        {
-            let u = Plane::svd(p).unwrap().normal();
-            let d: Vec<Vec<Vec<f32>>> = (vb - va).unwrap().to_vec3().unwrap();
-            for row in &d[0] {
-                for k in 0..3 {
-                    assert!((row[k] - u[k]).abs() < 1e-5, "{row:?} vs {u:?}");
-                }
-                assert!(row[3..].iter().all(|x| x.abs() < 1e-6), "{row:?}");
-            }
-        }
-    }
-
-    #[test]
-    fn query_residual_starts_at_zero_and_is_bounded() {
-        let vm = VarMap::new();
-        let mut cfg = Config::tiny();
-        cfg.query_residual = true;
-        let net =
-            GaptDar::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
-        let dev = Device::Cpu;
-        let m = 40;
-        let c = cfg.pointnet2d[1];
-        let fm = Tensor::randn(0f32, 1.0, (1, m, c), &dev).unwrap();
-        let warped = Tensor::rand(-0.9f32, 0.9, (1, m, 2), &dev).unwrap();
-        let depth = Tensor::rand(-5f32, 5.0, (1, m, 1), &dev).unwrap();
-        // The last layer starts at zero: the TPS and the map alone.
-        let (w0, d0) = net
-            .query_offsets(&fm, warped.clone(), depth.clone())
-            .unwrap();
-        assert_eq!(max_abs_diff(&w0, &warped), 0.0);
-        assert_eq!(max_abs_diff(&d0, &depth), 0.0);
-        // A saturated head moves each query by the bounds exactly, never more.
-        let vars = vm.data().lock().unwrap();
-        vars["query_head.layers.2.bias"]
-            .set(&Tensor::new(&[1e3f32, -1e3, 1e3], &dev).unwrap())
-            .unwrap();
-        drop(vars);
-        let (w1, d1) = net
-            .query_offsets(&fm, warped.clone(), depth.clone())
-            .unwrap();
-        let dw: Vec<Vec<f32>> = (&w1 - &warped)
-            .unwrap()
-            .squeeze(0)
-            .unwrap()
-            .to_vec2()
-            .unwrap();
-        let dd: Vec<Vec<f32>> = (&d1 - &depth)
-            .unwrap()
-            .squeeze(0)
-            .unwrap()
-            .to_vec2()
-            .unwrap();
-        for (a, d) in dw.iter().zip(&dd) {
-            assert!(
-                (a[0] - 0.1).abs() < 1e-5 && (a[1] + 0.1).abs() < 1e-5,
-                "{a:?}"
-            );
-            assert!((d[0] - 2.0).abs() < 1e-4, "{d:?}");
-        }
-        // Without the switch there is no head (old checkpoints load as they were trained).
-        let plain = model(false, false, &vm);
-        assert!(plain.query_head.is_none());
-    }
-
-    #[test]
-    fn depth_residual_adds_the_splatted_observed_depth() {
-        let vm = VarMap::new();
-        let (plain, residual) = (model(false, false, &vm), model(false, true, &vm));
-        let dev = Device::Cpu;
-        let (n, m) = (80, 30);
-        // observed (a, b, d) in metres and their normalised (a, b); warped queries and their features
-        let sw = Tensor::rand(-0.5f32, 0.5, (1, n, 3), &dev).unwrap();
-        let sw2 = (sw.narrow(2, 0, 2).unwrap() * 1.5).unwrap();
-        let warped = Tensor::rand(-0.9f32, 0.9, (1, m, 2), &dev).unwrap();
-        let c = plain.cfg.pointnet2d[1];
-        let fm = Tensor::randn(0f32, 1.0, (1, m, c), &dev).unwrap();
-        let (map_a, _) = plain.depth_map(&sw, &sw2, &warped, &fm).unwrap();
-        let (map_b, _) = residual.depth_map(&sw, &sw2, &warped, &fm).unwrap();
-        let hw = plain.cfg.depth_grid;
-        let vals = Tensor::cat(
-            &[
-                (sw.narrow(2, 2, 1).unwrap() * 100.0).unwrap(),
-                Tensor::ones((1, n, 1), DType::F32, &dev).unwrap(),
-            ],
-            2,
-        )
-        .unwrap();
-        let (mean, _) = splat_bilinear(&sw2, &vals, &GridBox::unit(), hw, hw)
-            .unwrap()
-            .mean(1e-3)
-            .unwrap();
-        let want = mean.narrow(1, 0, 1).unwrap();
-        let diff = max_abs_diff(&(map_b - map_a).unwrap(), &want);
-        assert!(diff < 1e-4, "{diff}");
-        // and the observed depth is not zero (the comparison is not vacuous)
-        assert!(
-            want.abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-                > 1.0
-        );
-    }
-}
+#[path = "deform_tests.rs"]
+mod tests;

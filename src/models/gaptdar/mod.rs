@@ -36,6 +36,7 @@ use crate::geom::plane::Plane;
 use crate::geom::tps::Tps;
 use crate::models::fusion::{check_batch, Batch, FusionStage};
 use crate::nn::bins::{rows, to_rows};
+use crate::nn::chamfer::chamfer_distance;
 use crate::nn::grid2d::{depth_log_l1, sobel_gradient_loss, splat_bilinear, GridBox};
 use crate::nn::point::{MlpOrder, SharedMlp};
 use crate::{Error, Result};
@@ -315,6 +316,12 @@ impl GaptDar {
                 total = (total + (&l * w.deformation)?)?;
                 terms.push(("direct", s(&l)?));
             }
+        }
+        // docs/gaptdar.md, "Chamfer term": rewards covering the garment, which the per-query L1 terms do not.
+        if w.chamfer > 0.0 {
+            let l = chamfer_distance(&d.points, &gt_pts)?;
+            total = (total + (&l * w.chamfer)?)?;
+            terms.push(("chamfer", s(&l)?));
         }
         Ok(Losses { total, terms })
     }

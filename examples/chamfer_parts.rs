@@ -1,0 +1,85 @@
+//! Splits D_chamf into its two directions per model and root: accuracy (mean distance of a predicted query to the
+//! GT surface samples) and completeness (mean distance of a GT sample to the predictions). A model whose
+//! predictions sit on the surface but bunch up has a small first and a large second term; D_chamf is their mean.
+//! Used for the GaPT-DAR Chamfer term (docs/gaptdar.md, "Chamfer term").
+//!
+//! ```text
+//! cargo run --release --example chamfer_parts -- --models gaptdar-shirt,garmenttracking-shirt,nn-propagation \
+//!     --data out/G6-2000/data/shirt-folding/Tshirt --data out/G6-2000/data/shirt-flattening/Tshirt
+//! ```
+
+mod common;
+
+use anyhow::{Context, Result};
+use clap::Parser;
+use gaptdar::data::Dataset;
+use gaptdar::geom::knn::NearestNeighbors;
+use gaptdar::models::load_tracker_with;
+use gaptdar::track::track_video;
+use std::path::PathBuf;
+
+#[derive(Parser)]
+#[command(
+    about = "D_chamf's two directions (accuracy, completeness) per model on the videos of data roots"
+)]
+struct Args {
+    /// Data roots (all their videos are tracked), e.g. those an `eval` run leaves under OUT/data/.
+    #[arg(long, required = true)]
+    data: Vec<PathBuf>,
+    /// Comma-separated checkpoint names or paths, or nn-propagation.
+    #[arg(long, value_delimiter = ',', required = true)]
+    models: Vec<String>,
+    /// The input-sampling seed: `eval` uses its `--seed` (2000 by default), so this matches its rows.
+    #[arg(long, default_value_t = 2000)]
+    seed: u64,
+    /// Run on the CPU even when built with CUDA.
+    #[arg(long)]
+    cpu: bool,
+}
+
+fn main() -> std::process::ExitCode {
+    common::run(try_main)
+}
+
+/// Mean distance from each point of `from` to its nearest point of `to`, metres.
+fn directed(from: &[[f32; 3]], to: &[[f32; 3]]) -> Result<f64> {
+    let nn = NearestNeighbors::new(to)?;
+    Ok(from.iter().map(|&p| nn.nearest(p).1).sum::<f64>() / from.len() as f64)
+}
+
+fn try_main() -> Result<()> {
+    let args = Args::parse();
+    let device = common::device(args.cpu)?;
+    let overrides = serde_json::json!({});
+    println!("| data | model | frames | accuracy (cm) | completeness (cm) | D_chamf (cm) | D_corr (cm) |");
+    println!("| --- | --- | --- | --- | --- | --- | --- |");
+    for root in &args.data {
+        let ds = Dataset::open(root).with_context(|| format!("opening {}", root.display()))?;
+        for name in &args.models {
+            let mut tracker = load_tracker_with(name, &device, &overrides)
+                .with_context(|| format!("model {name}"))?;
+            let opts = common::track_options(tracker.as_ref(), 0, 1.0, false, args.seed);
+            let (mut acc, mut comp, mut corr, mut frames) = (0.0, 0.0, 0.0, 0usize);
+            for v in ds.videos() {
+                let run = track_video(&ds, v, tracker.as_mut(), &opts)?;
+                for (f, r) in run.frames.iter().zip(&run.records) {
+                    acc += directed(&f.prediction.mesh_points, &f.gt_mesh_points)?;
+                    comp += directed(&f.gt_mesh_points, &f.prediction.mesh_points)?;
+                    corr += r.d_corr;
+                    frames += 1;
+                }
+            }
+            anyhow::ensure!(frames > 0, "{}: no tracked frames", root.display());
+            let cm = |s: f64| 100.0 * s / frames as f64;
+            println!(
+                "| {} | {name} | {frames} | {:.2} | {:.2} | {:.2} | {:.2} |",
+                root.display(),
+                cm(acc),
+                cm(comp),
+                cm(0.5 * (acc + comp)),
+                cm(corr)
+            );
+        }
+    }
+    Ok(())
+}

@@ -467,6 +467,7 @@ fn batched_pointnet2_equals_per_cloud_runs_and_has_fd_gradients() {
         fp3: vec![8],
         fp2: vec![8],
         fp1: vec![8],
+        pyg: Default::default(),
     };
     let vm = VarMap::new();
     let net = PointNet2::new(&cfg, VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu)).unwrap();

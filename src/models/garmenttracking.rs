@@ -16,7 +16,10 @@
 //! - **Loss**: `CE + CE(refined) + 10·MSE(mesh NOCS) + 10·MSE(warp)`; stage 3 is teacher-forced with GT NOCS.
 //!
 //! Deviation (docs/models.md): the released code samples the volume with query x on the volume's last axis
-//! (NOCS z); here each query axis samples its own axis. Checkpoints of the original code therefore do not load.
+//! (NOCS z); here each query axis samples its own axis. [`Config::released`] restores that and the other released
+//! behaviours, so the original checkpoints load ([`released::convert_checkpoint`], docs/compatibility.md).
+
+pub mod released;
 
 use crate::contracts::{
     tracked_queries, Observation, PairBatch, PairSizes, PoseTracker, Prediction, Trainable,
@@ -97,6 +100,11 @@ pub struct Config {
     /// σ of the kernel base's weights, NOCS units.
     #[serde(default = "default_warp_base_sigma")]
     pub warp_base_sigma: f32,
+    /// The released code's volume axes: the warp decoder's `grid_sample` gets the query `(x, y, z)` un-flipped,
+    /// so query x reads the volume's last axis (NOCS z). Off (each query axis reads its own axis, our fix) in
+    /// `paper()` and `tiny()`, on in `released()` (docs/compatibility.md).
+    #[serde(default)]
+    pub released_volume_axes: bool,
     /// Inference options.
     #[serde(default)]
     pub inference: InferenceOptions,
@@ -131,8 +139,21 @@ impl Config {
             warp_centered: false,
             warp_base_knn: 0,
             warp_base_sigma: default_warp_base_sigma(),
+            released_volume_axes: false,
             inference: InferenceOptions::default(),
             training: TrainingSettings::default(),
+        }
+    }
+
+    /// The released code's computation, so that its checkpoints load and compute what it computes:
+    /// [`Config::paper`] with its un-flipped volume axes ([`Config::released_volume_axes`]) and its refiner
+    /// ([`FusionConfig::released`]). `tests/released_parity.rs` checks it stage by stage against the released
+    /// code run by `scripts/released/golden.py` (docs/compatibility.md).
+    pub fn released() -> Self {
+        Config {
+            fusion: FusionConfig::released(),
+            released_volume_axes: true,
+            ..Config::paper()
         }
     }
 
@@ -155,6 +176,7 @@ impl Config {
             warp_centered: true,
             warp_base_knn: 8,
             warp_base_sigma: default_warp_base_sigma(),
+            released_volume_axes: false,
             inference: InferenceOptions {
                 decoding: NocsDecoding::tracking(),
             },
@@ -300,10 +322,18 @@ impl WarpField {
         // (B, N, C) -> (B·N, C) -> volume (B, C, d, d, d) indexed [b, c, ix, iy, iz].
         let volume = scatter_max_volume(&h.reshape((b * n, c))?, &index, b, d)?;
         let volume = self.unet.forward(&volume)?;
-        // grid_sample's x reads the last axis (iz): pass (z, y, x) so every query axis reads its own axis.
+        // grid_sample's x reads the last axis (iz): pass (z, y, x) so every query axis reads its own axis, or
+        // (x, y, z) as released.
         let grid: Vec<[f32; 3]> = queries
             .iter()
-            .map(|q| [q[2] * 2.0 - 1.0, q[1] * 2.0 - 1.0, q[0] * 2.0 - 1.0])
+            .map(|q| {
+                let g = q.map(|v| v * 2.0 - 1.0);
+                if cfg.released_volume_axes {
+                    g
+                } else {
+                    [g[2], g[1], g[0]]
+                }
+            })
             .collect();
         let sampled = trilinear_sample(&volume, &rows(&grid, b, dev)?)?;
         let m = queries.len() / b;

@@ -17,6 +17,7 @@ pub mod ops;
 pub mod point;
 pub mod resunet;
 pub mod sparse;
+pub mod torch_import;
 
 /// The code blocks of `docs/nn.md`, compiled and run as doc tests.
 #[cfg(doctest)]

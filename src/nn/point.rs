@@ -8,6 +8,9 @@ use rayon::prelude::*;
 use super::ops::{add_bias, max_points};
 use crate::{Error, Result};
 
+mod pyg;
+pub use pyg::PygOptions;
+
 /// Order of BatchNorm and ReLU in a [`SharedMlp`] layer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum MlpOrder {
@@ -124,21 +127,47 @@ impl SharedMlp {
 #[derive(Debug, Clone)]
 pub struct PointNet {
     mlp: SharedMlp,
+    last_bn: Option<candle_nn::BatchNorm>,
 }
 
 impl PointNet {
     /// `channels = [in, ..., out]`; BN → ReLU on every layer but the last (MiniPointNet).
     pub fn new(channels: &[usize], vb: VarBuilder) -> Result<Self> {
+        Self::with_last_bn(channels, false, vb)
+    }
+
+    /// As [`PointNet::new`]; with `last_bn` the last layer is followed by a BatchNorm (no ReLU,
+    /// `layers.{last}.bn.*`), as the released `MiniPointNetfeat`'s `bn3(conv3(x))`.
+    pub fn with_last_bn(channels: &[usize], last_bn: bool, vb: VarBuilder) -> Result<Self> {
+        let last = channels.len().saturating_sub(2);
+        let bn = if last_bn {
+            let c = *channels.last().unwrap_or(&0);
+            Some(candle_nn::batch_norm(
+                c,
+                1e-5,
+                vb.pp(format!("layers.{last}.bn")),
+            )?)
+        } else {
+            None
+        };
         Ok(Self {
             mlp: SharedMlp::new(channels, MlpOrder::BnRelu, true, vb)?,
+            last_bn: bn,
         })
     }
+
     /// (global (B, C'), point features after layer 1 (B, N, C1)).
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<(Tensor, Tensor)> {
         let p1 = self.mlp.layer_t(0, x, train)?;
         let mut h = p1.clone();
         for i in 1..self.mlp.layers.len() {
             h = self.mlp.layer_t(i, &h, train)?;
+        }
+        if let Some(bn) = &self.last_bn {
+            // (B, N, C) -> (B·N, C) for the BatchNorm over all points
+            let dims = h.dims().to_vec();
+            let c = *dims.last().unwrap_or(&0);
+            h = bn.forward_t(&h.reshape(((), c))?, train)?.reshape(dims)?;
         }
         Ok((max_points(&h)?, p1))
     }
@@ -564,6 +593,9 @@ pub struct PointNet2Config {
     pub fp2: Vec<usize>,
     /// FP1 MLP widths (input points, k = 3; its input is FP2's width + `in_channels`); the last is the output width.
     pub fp1: Vec<usize>,
+    /// The released libraries' sampling and grouping (all off by default; on in GarmentNets' `released()`).
+    #[serde(default)]
+    pub pyg: PygOptions,
 }
 
 impl PointNet2Config {
@@ -587,6 +619,7 @@ impl PointNet2Config {
             fp3: vec![256, 256],
             fp2: vec![256, 128],
             fp1: vec![128, 128, 128],
+            pyg: PygOptions::default(),
         }
     }
 
@@ -620,6 +653,9 @@ impl PointNet2Config {
     }
 }
 
+/// One set abstraction's output: centres, per-cloud counts, features.
+type SaLevelOut = (Vec<[f32; 3]>, Vec<usize>, Tensor);
+
 fn widths(first: usize, rest: &[usize]) -> Vec<usize> {
     std::iter::once(first).chain(rest.iter().copied()).collect()
 }
@@ -627,6 +663,7 @@ fn widths(first: usize, rest: &[usize]) -> Vec<usize> {
 /// The network of [`PointNet2Config`]. Names: `sa1.*`, `sa2.*`, `sa3.*`, `fp3.*`, `fp2.*`, `fp1.*`.
 #[derive(Debug, Clone)]
 pub struct PointNet2 {
+    pyg: PygOptions,
     sa1: SetAbstraction,
     sa2: SetAbstraction,
     sa3: GlobalAbstraction,
@@ -654,6 +691,7 @@ impl PointNet2 {
             )
         };
         Ok(Self {
+            pyg: cfg.pyg,
             sa1: sa(&cfg.sa1, cfg.in_channels, "sa1")?,
             sa2: sa(&cfg.sa2, c1, "sa2")?,
             sa3: GlobalAbstraction::new(&widths(c2 + 3, &cfg.global_mlp), vb.pp("sa3"))?,
@@ -672,8 +710,20 @@ impl PointNet2 {
         sizes: &[usize],
         train: bool,
     ) -> Result<(Tensor, Tensor)> {
-        let (p1, s1, x1) = self.sa1.forward_batch_t(x, pos, sizes, train)?;
-        let (p2, s2, x2) = self.sa2.forward_batch_t(&x1, &p1, &s1, train)?;
+        self.forward_with_starts_t(x, pos, sizes, None, train)
+    }
+
+    /// The global abstraction and the three feature propagations after the two set abstractions `l1`, `l2`
+    /// (centres, per-cloud counts, features).
+    fn propagate_t(
+        &self,
+        x: &Tensor,
+        pos: &[[f32; 3]],
+        sizes: &[usize],
+        (p1, s1, x1): SaLevelOut,
+        (p2, s2, x2): SaLevelOut,
+        train: bool,
+    ) -> Result<(Tensor, Tensor)> {
         let g = self.sa3.forward_batch_t(&x2, &p2, &s2, train)?;
         // The global feature sits at each cloud's origin-free "centre": with k = 1 it is broadcast to every point.
         let origins = vec![[0f32; 3]; sizes.len()];

@@ -201,6 +201,11 @@ pub struct FusionConfig {
     pub refiner_point_head: [usize; 2],
     /// Refiner widths: hidden layers of the mesh scale-and-offset head.
     pub refiner_mesh_head: [usize; 2],
+    /// The released refiner's MiniPointNets end in `bn3(conv3(x))`: a BatchNorm (no ReLU) after their last
+    /// layer. Off (a plain last layer) in `paper()` and `tiny()`, on in the models' `released()` presets
+    /// (docs/compatibility.md); checkpoints without the field load with it off.
+    #[serde(default)]
+    pub refiner_last_bn: bool,
 }
 
 impl FusionConfig {
@@ -226,6 +231,16 @@ impl FusionConfig {
             refiner_mesh_global: [512, 512, 1024],
             refiner_point_head: [1024, 512],
             refiner_mesh_head: [512, 256],
+            refiner_last_bn: false,
+        }
+    }
+
+    /// [`FusionConfig::paper`] with the released code's refiner ([`FusionConfig::refiner_last_bn`]), so the
+    /// released checkpoints load (docs/compatibility.md).
+    pub fn released() -> Self {
+        FusionConfig {
+            refiner_last_bn: true,
+            ..FusionConfig::paper()
         }
     }
 
@@ -255,6 +270,7 @@ impl FusionConfig {
             refiner_mesh_global: [64, 64, 128],
             refiner_point_head: [128, 64],
             refiner_mesh_head: [64, 32],
+            refiner_last_bn: false,
         }
     }
 

@@ -29,18 +29,24 @@ impl Refiner {
         let [k1, k2] = cfg.refiner_mesh_head;
         let [_, _, mgg] = cfg.refiner_mesh_global;
         Ok(Self {
-            point_net: PointNet::new(
+            point_net: PointNet::with_last_bn(
                 &[point_in, cfg.refiner_point[0], cfg.refiner_point[1], pg],
+                cfg.refiner_last_bn,
                 vb.pp("point_net"),
             )?,
-            mesh_net: PointNet::new(&[3, m1, cfg.refiner_mesh[1], mg], vb.pp("mesh_net"))?,
-            mesh_global_net: PointNet::new(
+            mesh_net: PointNet::with_last_bn(
+                &[3, m1, cfg.refiner_mesh[1], mg],
+                cfg.refiner_last_bn,
+                vb.pp("mesh_net"),
+            )?,
+            mesh_global_net: PointNet::with_last_bn(
                 &[
                     mesh_global_in,
                     cfg.refiner_mesh_global[0],
                     cfg.refiner_mesh_global[1],
                     mgg,
                 ],
+                cfg.refiner_last_bn,
                 vb.pp("mesh_global_net"),
             )?,
             point_head: SharedMlp::new(

@@ -12,6 +12,8 @@ pub(super) struct CanonicalNet {
     head: [Linear; 2],
     dropout: Dropout,
     nocs_head: Linear,
+    /// The released global head (grip-point NOCS bins), when [`Config::grip_head`].
+    grip_head: Option<[Linear; 2]>,
 }
 
 impl CanonicalNet {
@@ -26,18 +28,31 @@ impl CanonicalNet {
             ],
             dropout: Dropout::new(cfg.dropout),
             nocs_head: candle_nn::linear(f, cfg.nocs_bins * 3, vb.pp("nocs_head"))?,
+            grip_head: if cfg.grip_head {
+                let g = *cfg.pointnet2.global_mlp.last().unwrap_or(&0);
+                Some([
+                    candle_nn::linear(g, g, vb.pp("grip_head.0"))?,
+                    candle_nn::linear(g, cfg.nocs_bins * 3, vb.pp("grip_head.1"))?,
+                ])
+            } else {
+                None
+            },
         })
     }
 
+    /// (logits (B, N, bins, 3), features (B, N, F), grip logits (B, bins, 3) with the grip head); `fps_starts`:
+    /// the set abstractions' FPS start rows ([`crate::nn::point::PointNet2::forward_with_starts_t`]).
+    #[allow(clippy::too_many_arguments)]
     pub(super) fn forward(
         &self,
         cfg: &Config,
         pos: &[[f32; 3]],
         rgb: &[[f32; 3]],
         b: usize,
+        fps_starts: Option<&[usize]>,
         dev: &Device,
         train: bool,
-    ) -> Result<(Tensor, Tensor)> {
+    ) -> Result<(Tensor, Tensor, Option<Tensor>)> {
         let _span = tracing::info_span!("garmentnets.canonical").entered();
         let n = pos.len() / b;
         let mut x = Tensor::from_vec(
@@ -54,7 +69,18 @@ impl CanonicalNet {
             )?;
             x = Tensor::cat(&[&x, &p], 1)?;
         }
-        let (h, _global) = self.backbone.forward_t(&x, pos, &vec![n; b], train)?;
+        let (h, global) =
+            self.backbone
+                .forward_with_starts_t(&x, pos, &vec![n; b], fps_starts, train)?;
+        // ReLU → Dropout → Linear → Dropout → Linear (no nonlinearity between the two, as released)
+        let grip = match &self.grip_head {
+            Some([l1, l2]) => {
+                let g = self.dropout.forward_t(&global.relu()?, train)?;
+                let g = self.dropout.forward_t(&l1.forward(&g)?, train)?;
+                Some(l2.forward(&g)?.reshape((b, cfg.nocs_bins, 3))?)
+            }
+            None => None,
+        };
         // Linear → ReLU → Dropout → Linear → Dropout: the 128-d per-point feature.
         let h = self
             .dropout
@@ -65,8 +91,8 @@ impl CanonicalNet {
             .nocs_head
             .forward(&features)?
             .reshape((b, n, cfg.nocs_bins, 3))?;
-        // (logits (B, N, bins, 3), features (B, N, F))
-        Ok((logits, features.reshape((b, n, cfg.feature_dim))?))
+        // (logits (B, N, bins, 3), features (B, N, F), grip logits)
+        Ok((logits, features.reshape((b, n, cfg.feature_dim))?, grip))
     }
 }
 

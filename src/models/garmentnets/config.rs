@@ -5,7 +5,7 @@ use super::MODEL_NAME;
 use crate::contracts::{PairSizes, VolumeSampling, NUM_PRESAMPLE};
 use crate::hub::ModelConfig;
 use crate::nn::dense3d::UNet3DConfig;
-use crate::nn::point::{PointNet2Config, SaLevel};
+use crate::nn::point::{PointNet2Config, PygOptions, SaLevel};
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
 
@@ -136,6 +136,19 @@ pub struct Config {
     /// lies (docs/models.md, "GarmentNets", run GN2).
     #[serde(default)]
     pub xyz_features: bool,
+    /// The released code's volume axes: its decoders' `grid_sample` gets the query `(x, y, z)` un-flipped, so
+    /// query x reads the volume's last axis (NOCS z). Off (our fix) in `paper()`/`tiny()`, on in `released()`.
+    #[serde(default)]
+    pub released_volume_axes: bool,
+    /// The released decoders' last layer is `Linear → ReLU → BatchNorm` like the others (its `MLP` helper); off
+    /// (a plain Linear output, our fix) in `paper()`/`tiny()`, on in `released()`.
+    #[serde(default)]
+    pub decoder_last_relu_bn: bool,
+    /// The released stage 1's global head, which predicts the grip point's NOCS bins from the global feature:
+    /// `ReLU → Dropout → Linear(g, g) → Dropout → Linear(g, bins·3)` (`grip_head.{0,1}`). Off in
+    /// `paper()`/`tiny()` (no grip loss), on in `released()` so that the released weights load.
+    #[serde(default)]
+    pub grip_head: bool,
     /// Inference options.
     #[serde(default)]
     pub inference: InferenceOptions,
@@ -176,9 +189,31 @@ impl Config {
             centered: false,
             canonical_yaw: false,
             xyz_features: false,
+            released_volume_axes: false,
+            decoder_last_relu_bn: false,
+            grip_head: false,
             inference: InferenceOptions::paper(),
             training: TrainingSettings::paper(),
         }
+    }
+
+    /// The released code's computation, so that its checkpoints load and compute what it computes:
+    /// [`Config::paper`] with its volume axes, decoders ending in ReLU + BN, the grip head, and PyG 1.7.2's
+    /// sampling and grouping (random FPS start, `dist < r`, `PointConv`'s self loop; [`PygOptions`]).
+    /// `tests/released_parity.rs` checks it against the released code (docs/compatibility.md).
+    pub fn released() -> Self {
+        let mut c = Config {
+            released_volume_axes: true,
+            decoder_last_relu_bn: true,
+            grip_head: true,
+            ..Config::paper()
+        };
+        c.pointnet2.pyg = PygOptions {
+            fps_random_start: true,
+            strict_radius: true,
+            self_loop: true,
+        };
+        c
     }
 
     /// The CPU preset (docs/models.md, "GarmentNets"): 1000 points, narrow PointNet++ (32 neighbours), 64-d
@@ -208,6 +243,7 @@ impl Config {
                 fp3: vec![128, 128],
                 fp2: vec![128, 64],
                 fp1: vec![64, 64],
+                pyg: Default::default(),
             },
             feature_dim: 64,
             dropout: 0.0,
@@ -225,6 +261,9 @@ impl Config {
             centered: true,
             canonical_yaw: true,
             xyz_features: true,
+            released_volume_axes: false,
+            decoder_last_relu_bn: false,
+            grip_head: false,
             inference: InferenceOptions::tiny(),
             training: TrainingSettings::tiny(),
         }

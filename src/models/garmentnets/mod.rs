@@ -38,6 +38,7 @@ use serde::{Deserialize, Serialize};
 
 pub mod canonical;
 pub mod config;
+pub mod released;
 pub mod volume;
 
 pub use canonical::bin_confidence;
@@ -78,6 +79,8 @@ pub struct Canonical {
     pub logits: Tensor,
     /// (B, N, F) per-point features.
     pub features: Tensor,
+    /// (B, bins, 3) the grip point's NOCS logits, with [`Config::grip_head`].
+    pub grip_logits: Option<Tensor>,
     /// The input points in their frames' local coordinates (B·N rows), and the frames.
     pub local: Vec<[f32; 3]>,
     /// The per-frame local frames the network worked in (world frames without canonical yaw).
@@ -170,16 +173,30 @@ impl GarmentNets {
         b: usize,
         train: bool,
     ) -> Result<Canonical> {
+        self.canonical_with_fps_starts(pos, rgb, b, None, train)
+    }
+
+    /// [`GarmentNets::canonical`] with the PointNet++ FPS start rows given (SA1's B, then SA2's B; e.g. those
+    /// the released code drew at random, [`crate::nn::point::PointNet2::forward_with_starts_t`]).
+    pub fn canonical_with_fps_starts(
+        &self,
+        pos: &[[f32; 3]],
+        rgb: &[[f32; 3]],
+        b: usize,
+        fps_starts: Option<&[usize]>,
+        train: bool,
+    ) -> Result<Canonical> {
         let n = self.cfg.num_points;
         check_rows("points", pos, b * n)?;
         check_rows("colours", rgb, b * n)?;
         let (local, frames) = fit_clouds(pos, b, self.cfg.centered, self.cfg.canonical_yaw);
-        let (logits, features) =
+        let (logits, features, grip_logits) =
             self.canonical
-                .forward(&self.cfg, &local, rgb, b, &self.device, train)?;
+                .forward(&self.cfg, &local, rgb, b, fps_starts, &self.device, train)?;
         Ok(Canonical {
             logits,
             features,
+            grip_logits,
             local,
             frames,
         })
@@ -187,7 +204,7 @@ impl GarmentNets {
 
     /// Stage 2's feature volume from stage 1's (detached) output: points placed at their argmax NOCS.
     /// `nocs` and `confidence` (B, N, 3) are the decoded logits, computed once by the caller.
-    fn feature_volume(
+    pub fn feature_volume(
         &self,
         c: &Canonical,
         nocs: &[[f32; 3]],
@@ -214,7 +231,7 @@ impl GarmentNets {
         queries: &[[f32; 3]],
         train: bool,
     ) -> Result<Tensor> {
-        let f = self.volume.read(volume, queries, &self.device)?;
+        let f = self.volume.read(&self.cfg, volume, queries, &self.device)?;
         Ok(self.volume.wnf_decoder.forward_t(&f, train)?.squeeze(2)?)
     }
 
@@ -229,7 +246,7 @@ impl GarmentNets {
     ) -> Result<Tensor> {
         let b = volume.dim(0)?;
         let q = queries.len() / b.max(1);
-        let f = self.volume.read(volume, queries, &self.device)?;
+        let f = self.volume.read(&self.cfg, volume, queries, &self.device)?;
         // (B, Q, 3) in each frame's local coordinates
         let out = self.volume.warp_decoder.forward_t(&f, train)?;
         let rot: Vec<f32> = frames

@@ -33,13 +33,13 @@ impl VolumeNet {
             wnf_decoder: SharedMlp::new(
                 &[c, h0, h1, 1],
                 MlpOrder::ReluBn,
-                true,
+                !cfg.decoder_last_relu_bn,
                 vb.pp("wnf_decoder"),
             )?,
             warp_decoder: SharedMlp::new(
                 &[c, h0, h1, 3],
                 MlpOrder::ReluBn,
-                true,
+                !cfg.decoder_last_relu_bn,
                 vb.pp("warp_decoder"),
             )?,
         })
@@ -86,15 +86,24 @@ impl VolumeNet {
     /// Volume features at NOCS `queries` (B·Q rows) → (B, Q, C).
     pub(super) fn read(
         &self,
+        cfg: &Config,
         volume: &Tensor,
         queries: &[[f32; 3]],
         dev: &Device,
     ) -> Result<Tensor> {
         let b = volume.dim(0)?;
-        // grid_sample's x reads the last axis (iz): pass (z, y, x) so that each query axis reads its own axis.
+        // grid_sample's x reads the last axis (iz): pass (z, y, x) so that each query axis reads its own axis,
+        // or (x, y, z) as released.
         let grid: Vec<[f32; 3]> = queries
             .iter()
-            .map(|q| [q[2] * 2.0 - 1.0, q[1] * 2.0 - 1.0, q[0] * 2.0 - 1.0])
+            .map(|q| {
+                let g = q.map(|v| v * 2.0 - 1.0);
+                if cfg.released_volume_axes {
+                    g
+                } else {
+                    [g[2], g[1], g[0]]
+                }
+            })
             .collect();
         trilinear_sample(volume, &rows(&grid, b, dev)?)
     }

@@ -309,6 +309,9 @@ pub struct PairBatch {
     pub volume_queries: Vec<[f32; 3]>,
     /// The winding number at each volume query.
     pub volume_wnf: Vec<f32>,
+    /// GarmentNets' grip-point targets, one per pair, where [`PairSizes::grip`] asks for them: the NOCS of frame
+    /// k+1's grip point by the [`GripTarget`] rule; `None` for a frame that rule gives no target (no hand grips).
+    pub gt_grip_nocs: Vec<Option<[f32; 3]>>,
 }
 
 impl PairBatch {
@@ -327,6 +330,7 @@ impl PairBatch {
         self.gt_planes.extend(o.gt_planes);
         self.volume_queries.extend(o.volume_queries);
         self.volume_wnf.extend(o.volume_wnf);
+        self.gt_grip_nocs.extend(o.gt_grip_nocs);
     }
 }
 
@@ -345,6 +349,24 @@ pub struct PairSizes {
     pub volume: Option<VolumeSampling>,
     /// Ground-truth plane targets (GaPT-DAR); `None` for the others.
     pub planes: Option<PlaneSearch>,
+    /// Grip-point targets (GarmentNets with the released grip head); `None` for the others.
+    pub grip: Option<GripTarget>,
+}
+
+/// Which point of a frame's mesh is its grip-point target ([`PairBatch::gt_grip_nocs`]; GarmentNets' global
+/// head, docs/compatibility.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GripTarget {
+    /// Mesh vertex 0's NOCS on every frame, gripped or not: what the released code trains GarmentNets on
+    /// VR-Folding with (GarmentTracking 83d3a08, `datasets/static_dataset.py`: `grip_vertex_idx: 0`, marked
+    /// "TODO"), since VR-Folding stores no single grip vertex.
+    #[default]
+    FirstVertex,
+    /// The held point: the mean NOCS of the left hand's grip vertex ids if it grips, else the right hand's; no
+    /// target on a frame where neither hand grips. GarmentNets' own meaning (its garments hang from one gripped
+    /// vertex, `cloth_nocs_verts[grip_vertex_idx]`), carried over to two hands.
+    Held,
 }
 
 /// GarmentTracking's input pipeline draws this many garment points per frame before voxel downsampling

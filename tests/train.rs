@@ -23,6 +23,7 @@ const SIZES: PairSizes = PairSizes {
     voxel_size: 0.005,
     volume: None,
     planes: None,
+    grip: None,
 };
 
 #[test]

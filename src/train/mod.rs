@@ -19,7 +19,7 @@ pub mod targets;
 
 pub use card::{model_card, CardInfo};
 pub use pairs::{pair_batch, pair_batch_between, pair_batch_with, Augment};
-pub use targets::{volume_targets, Targets};
+pub use targets::{grip_target, volume_targets, Targets};
 
 use crate::contracts::{PairBatch, Trainable};
 use crate::data::{Dataset, Split};

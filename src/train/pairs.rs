@@ -1,6 +1,6 @@
 //! Training pairs: two sampled frames of one video, their targets, GarmentTracking's augmentation.
 
-use super::targets::{volume_targets, Targets};
+use super::targets::{grip_target, volume_targets, Targets};
 use crate::contracts::{PairBatch, PairSizes};
 use crate::data::sample::{sample_frame, NocsNoise, SurfaceSamples};
 use crate::data::vrfolding::parse_sample_key;
@@ -144,8 +144,13 @@ pub fn pair_batch_with(
         Some(search) => vec![targets.planes(&f2.key, &f2.mesh, search, y_rotation)?],
         None => Vec::new(),
     };
+    let gt_grip_nocs = match sizes.grip {
+        Some(rule) => vec![grip_target(rule, &f2)?],
+        None => Vec::new(),
+    };
     Ok(PairBatch {
         batch_size: 1,
+        gt_grip_nocs,
         volume_queries,
         volume_wnf,
         pos1,

@@ -1,13 +1,14 @@
 //! Training targets beyond the pair's own points, built in one place for every model, by the trainer, never
 //! inside a model's forward: GarmentNets' winding-number queries ([`volume_targets`], from the instance's
 //! winding-number volume, which `Dataset::winding_volume` reads or computes and caches) and GaPT-DAR's
-//! ground-truth planes ([`Targets::planes`], the plane of least lost area, cached per frame and per video).
+//! ground-truth planes ([`Targets::planes`], the plane of least lost area, cached per frame and per video) and
+//! GarmentNets' grip-point NOCS ([`grip_target`]).
 //! What a pair needs is said by the model's [`crate::contracts::PairSizes`].
 
 use std::collections::HashMap;
 use std::sync::Mutex;
 
-use crate::contracts::{PairPlanes, PlaneSearch, PlaneTarget, VolumeSampling};
+use crate::contracts::{GripTarget, PairPlanes, PlaneSearch, PlaneTarget, VolumeSampling};
 use crate::data::sample::SurfaceSamples;
 use crate::geom::gt_plane::{gt_plane, GtPlaneOptions};
 use crate::geom::plane::Plane;
@@ -43,6 +44,45 @@ pub fn volume_targets(
     }
     let wnf = q.iter().map(|&p| volume.sample(p)).collect();
     Ok((q, wnf))
+}
+
+/// The grip-point NOCS of `frame` by `rule` ([`GripTarget`]); `None` where the rule gives none (no hand grips,
+/// [`GripTarget::Held`]). Fails on a grip id outside the mesh or a mesh without vertices.
+pub fn grip_target(rule: GripTarget, frame: &crate::data::Frame) -> Result<Option<[f32; 3]>> {
+    let nocs = &frame.mesh.nocs_verts;
+    let vertex = |i: i32| {
+        usize::try_from(i)
+            .ok()
+            .and_then(|i| nocs.get(i).copied())
+            .ok_or_else(|| {
+                Error::invalid(format!(
+                    "{}: grip vertex {i} is not one of the mesh's {} vertices",
+                    frame.key,
+                    nocs.len()
+                ))
+            })
+    };
+    match rule {
+        GripTarget::FirstVertex => vertex(0).map(Some),
+        GripTarget::Held => {
+            let held = |ids: &[i32]| ids.first().is_some_and(|&i| i != -1);
+            let ids = if held(&frame.left_grip) {
+                &frame.left_grip
+            } else if held(&frame.right_grip) {
+                &frame.right_grip
+            } else {
+                return Ok(None);
+            };
+            let mut sum = [0f64; 3];
+            for &i in ids {
+                let p = vertex(i)?;
+                for a in 0..3 {
+                    sum[a] += p[a] as f64;
+                }
+            }
+            Ok(Some(sum.map(|v| (v / ids.len() as f64) as f32)))
+        }
+    }
 }
 
 /// The trainer's target builder: caches the GT planes across pairs (a plane search costs tens of milliseconds per

@@ -307,6 +307,7 @@ impl FusionConfig {
             voxel_size: self.voxel_size,
             volume: None,
             planes: None,
+            grip: None,
         }
     }
 

@@ -2,7 +2,7 @@
 //! ([`InferenceOptions`]) and the training settings ([`TrainingSettings`]).
 
 use super::MODEL_NAME;
-use crate::contracts::{PairSizes, VolumeSampling, NUM_PRESAMPLE};
+use crate::contracts::{GripTarget, PairSizes, VolumeSampling, NUM_PRESAMPLE};
 use crate::hub::ModelConfig;
 use crate::nn::dense3d::UNet3DConfig;
 use crate::nn::point::{PointNet2Config, PygOptions, SaLevel};
@@ -56,10 +56,16 @@ pub struct TrainingSettings {
     pub volume_queries: VolumeSampling,
     /// Loss weights: NOCS CE (stage 1); winding-number MSE and warp MSE (stage 2).
     pub loss_weights: [f64; 3],
+    /// Weight of the grip-point CE in stage 1, with [`Config::grip_head`] (the released
+    /// `grip_point_loss_weight: 1`); absent from older `training.json` files = 1.
+    pub grip_loss_weight: f64,
+    /// Which point is the grip target, with [`Config::grip_head`] (absent = [`GripTarget::FirstVertex`], the
+    /// released code's on VR-Folding).
+    pub grip_target: GripTarget,
 }
 
 impl TrainingSettings {
-    /// The original's: 6000 uniform queries, unit weights.
+    /// The original's: 6000 uniform queries, unit weights (the grip CE's too, used only with the grip head).
     pub fn paper() -> Self {
         TrainingSettings {
             volume_queries: VolumeSampling {
@@ -69,6 +75,8 @@ impl TrainingSettings {
                 resolution: 128,
             },
             loss_weights: [1.0, 1.0, 1.0],
+            grip_loss_weight: 1.0,
+            grip_target: GripTarget::FirstVertex,
         }
     }
 
@@ -82,6 +90,7 @@ impl TrainingSettings {
                 resolution: 64,
             },
             loss_weights: [1.0, 1.0, 10.0],
+            ..TrainingSettings::paper()
         }
     }
 }
@@ -146,7 +155,8 @@ pub struct Config {
     pub decoder_last_relu_bn: bool,
     /// The released stage 1's global head, which predicts the grip point's NOCS bins from the global feature:
     /// `ReLU → Dropout → Linear(g, g) → Dropout → Linear(g, bins·3)` (`grip_head.{0,1}`). Off in
-    /// `paper()`/`tiny()` (no grip loss), on in `released()` so that the released weights load.
+    /// `paper()`/`tiny()` (no grip loss), on in `released()` so that the released weights load and stage 1 trains
+    /// with the released grip CE ([`super::grip_cross_entropy`], [`TrainingSettings::grip_loss_weight`]).
     #[serde(default)]
     pub grip_head: bool,
     /// Inference options.
@@ -278,6 +288,7 @@ impl Config {
             voxel_size: self.voxel_size,
             volume: Some(self.training.volume_queries),
             planes: None,
+            grip: self.grip_head.then_some(self.training.grip_target),
         }
     }
 

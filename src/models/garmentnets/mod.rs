@@ -20,7 +20,9 @@
 //! Fixed quirks of the released code (docs/models.md, "GarmentNets"): the volume is read with each query axis on
 //! its own axis (the original reads it with x and z swapped relative to the splat); the decoders' output layers
 //! are plain linear maps (the original ends them in ReLU + BatchNorm). The grip-point head is left out: its
-//! prediction is unused (and mis-decoded) in the original evaluation.
+//! prediction is unused (and mis-decoded) in the original evaluation. [`Config::released`] has all three as
+//! released, the grip head trained by the released grip CE in stage 1 ([`grip_cross_entropy`], weight
+//! [`TrainingSettings::grip_loss_weight`], target [`crate::contracts::GripTarget`]).
 
 use crate::contracts::{
     Observation, PairBatch, PairSizes, PoseTracker, Prediction, Surface, Trainable,
@@ -66,6 +68,9 @@ pub struct Losses {
     pub total: Tensor,
     /// Stage 1: NOCS bin cross-entropy.
     pub nocs_ce: f32,
+    /// Stage 1 with [`Config::grip_head`]: the grip point's bin cross-entropy (NaN without the head, and on a
+    /// batch with no grip target).
+    pub grip_ce: f32,
     /// Stage 2: winding-number MSE.
     pub wnf_mse: f32,
     /// Stage 2: warp-field position MSE.
@@ -279,11 +284,21 @@ impl GarmentNets {
             Stage::Canonical => {
                 let c = self.canonical(&x.pos2, &x.rgb2, b, train)?;
                 let ce = bin_cross_entropy(&c.logits, &x.gt_nocs2)?;
+                let nocs_ce = ce.to_scalar::<f32>()?;
+                let mut total = (ce * w_ce)?;
+                let mut grip_ce = f32::NAN;
+                if let Some(logits) = &c.grip_logits {
+                    if let Some(g) = grip_cross_entropy(logits, &x.gt_grip_nocs)? {
+                        grip_ce = g.to_scalar::<f32>()?;
+                        total = (total + (g * self.cfg.training.grip_loss_weight)?)?;
+                    }
+                }
                 Ok(Losses {
-                    nocs_ce: ce.to_scalar::<f32>()?,
+                    nocs_ce,
+                    grip_ce,
                     wnf_mse: f32::NAN,
                     warp_mse: f32::NAN,
-                    total: (ce * w_ce)?,
+                    total,
                 })
             }
             Stage::Volume => {
@@ -315,6 +330,7 @@ impl GarmentNets {
                 let total = ((&wnf_mse * w_wnf)? + (&warp_mse * w_warp)?)?;
                 Ok(Losses {
                     nocs_ce: f32::NAN,
+                    grip_ce: f32::NAN,
                     wnf_mse: wnf_mse.to_scalar::<f32>()?,
                     warp_mse: warp_mse.to_scalar::<f32>()?,
                     total,
@@ -416,6 +432,39 @@ impl GarmentNets {
     }
 }
 
+/// The released grip-point loss: cross-entropy over the bins per axis of grip logits (B, bins, 3) against
+/// [`PairBatch::gt_grip_nocs`] (one target per frame, binned as the released `VirtualGrid` bins NOCS, like the
+/// per-point targets), the mean over the frames that have a target × 3 axes (`nn.CrossEntropyLoss` on
+/// `(B, bins, 3)` logits). `None` when no frame has a target; an error when the targets are not one per frame.
+pub fn grip_cross_entropy(logits: &Tensor, targets: &[Option<[f32; 3]>]) -> Result<Option<Tensor>> {
+    let (b, bins, _) = logits.dims3()?;
+    if targets.len() != b {
+        return Err(Error::invalid(format!(
+            "garmentnets: {} grip targets for {b} frames (the grip head needs PairSizes::grip)",
+            targets.len()
+        )));
+    }
+    let (rows, points): (Vec<u32>, Vec<[f32; 3]>) = targets
+        .iter()
+        .enumerate()
+        .filter_map(|(i, t)| t.map(|p| (i as u32, p)))
+        .unzip();
+    if rows.is_empty() {
+        return Ok(None);
+    }
+    check_rows("gt_grip_nocs", &points, rows.len())?;
+    let k = rows.len();
+    let picked = if k == b {
+        logits.clone()
+    } else {
+        logits.index_select(&Tensor::new(rows, logits.device())?, 0)?
+    };
+    Ok(Some(bin_cross_entropy(
+        &picked.reshape((k, 1, bins, 3))?,
+        &points,
+    )?))
+}
+
 impl PoseTracker for GarmentNets {
     fn name(&self) -> &str {
         MODEL_NAME
@@ -453,8 +502,9 @@ impl PoseTracker for GarmentNets {
 impl Trainable for GarmentNets {
     fn pair_sizes(&self) -> PairSizes {
         let mut s = self.cfg.pair_sizes();
-        if self.stage == Stage::Canonical {
-            s.volume = None; // stage 1 needs no winding-number targets
+        match self.stage {
+            Stage::Canonical => s.volume = None, // stage 1 needs no winding-number targets
+            Stage::Volume => s.grip = None,      // nor stage 2 grip targets (stage 1 is frozen)
         }
         s
     }
@@ -462,6 +512,7 @@ impl Trainable for GarmentNets {
     fn loss_t(&self, batch: &PairBatch, train: bool) -> Result<(Tensor, Vec<(&'static str, f32)>)> {
         let l = self.forward_train_t(batch, train)?;
         let terms = match self.stage {
+            Stage::Canonical if self.cfg.grip_head => vec![("ce", l.nocs_ce), ("grip", l.grip_ce)],
             Stage::Canonical => vec![("ce", l.nocs_ce)],
             Stage::Volume => vec![("wnf", l.wnf_mse), ("warp", l.warp_mse)],
         };

@@ -32,6 +32,9 @@ struct Args {
     /// The input-sampling seed: `eval` uses its `--seed` (2000 by default), so this matches its rows.
     #[arg(long, default_value_t = 2000)]
     seed: u64,
+    /// Inference overrides for every model, as `eval --inference` (e.g. '{"coverage_iters": 0}').
+    #[arg(long)]
+    inference: Option<String>,
     /// Run on the CPU even when built with CUDA.
     #[arg(long)]
     cpu: bool,
@@ -50,7 +53,7 @@ fn directed(from: &[[f32; 3]], to: &[[f32; 3]]) -> Result<f64> {
 fn try_main() -> Result<()> {
     let args = Args::parse();
     let device = common::device(args.cpu)?;
-    let overrides = serde_json::json!({});
+    let overrides = common::inference_overrides(args.inference.as_deref())?;
     println!("| data | model | frames | accuracy (cm) | completeness (cm) | D_chamf (cm) | D_corr (cm) |");
     println!("| --- | --- | --- | --- | --- | --- | --- |");
     for root in &args.data {

@@ -100,14 +100,15 @@ fn garmenttracking_shirt_is_the_tiny_preset() {
 
 #[test]
 fn gaptdar_shirt_meets_its_thresholds() {
-    // Measured: D_nocs 22.15 cm, D_corr 8.49 cm, D_chamf 2.18 cm over 11 frames, voted planes 9.2° from the GT
-    // planes on average (session 8, run G2; the checkpoint before session 8: 31.65 / 19.57 / 5.09). +25 %.
+    // Measured: D_nocs 22.81 cm, D_corr 5.97 cm, D_chamf 1.24 cm over 11 frames, voted planes 7.3° from the GT
+    // planes on average (session 10, run G6 with the coverage fit; run G2: 22.15 / 8.49 / 2.18, 9.2°; the
+    // checkpoint before session 8: 31.65 / 19.57 / 5.09). +25 %.
     let s = track("gaptdar-shirt");
-    check_summary("gaptdar-shirt", &s, 27.69, 10.61, 2.73);
+    check_summary("gaptdar-shirt", &s, 28.51, 7.47, 1.55);
     let angle = s.plane_angle_deg.expect("gaptdar reports its plane angle");
     assert!(
-        angle < 11.5,
-        "voted planes {angle}° from the GT planes ≥ 11.5°"
+        angle < 9.1,
+        "voted planes {angle}° from the GT planes ≥ 9.1°"
     );
 }
 

@@ -8,6 +8,7 @@ use super::planes::{planes_tensor, BatchPlanes};
 use super::voting::{vote_plane, VoteHeads};
 use super::{Deformation, Deformed, GaptDar, Projection};
 use crate::contracts::PlaneView;
+use crate::geom::knn::NearestNeighbors;
 use crate::geom::plane::Plane;
 use crate::geom::prealign::PreAlignment;
 use crate::nn::bins::{rows, to_rows, to_rows2};
@@ -299,12 +300,6 @@ impl GaptDar {
         let g2 = self.cfg.tps_grid * self.cfg.tps_grid;
         let ridge = f64::from(self.cfg.tps_fit_ridge).max(1e-3);
         let (observed, mesh) = (to_rows2(sw2)?, to_rows2(sm2)?);
-        let nearest = |set: &[[f32; 2]], q: &[f32; 2]| -> (usize, f32) {
-            set.iter()
-                .enumerate()
-                .map(|(k, p)| (k, (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)))
-                .fold((0, f32::MAX), |best, c| if c.1 < best.1 { c } else { best })
-        };
         let mut theta = theta.detach().flatten_all()?.to_vec1::<f32>()?;
         for _ in 0..iters {
             let warped = to_rows2(
@@ -312,16 +307,28 @@ impl GaptDar {
                     .tps
                     .warp(sm2, &Tensor::from_slice(&theta, (b, g2, 2), &self.device)?)?,
             )?;
+            // A non-finite warp (non-finite input) is left as it is: the frame's prediction reports it.
+            if warped
+                .iter()
+                .chain(&observed)
+                .flatten()
+                .any(|v| !v.is_finite())
+            {
+                break;
+            }
             let mut next = Vec::with_capacity(theta.len());
             for i in 0..b {
                 let (w, obs) = (&warped[i * m..(i + 1) * m], &observed[i * n..(i + 1) * n]);
                 let mesh = &mesh[i * m..(i + 1) * m];
-                let (mut from, mut to): (Vec<[f32; 2]>, Vec<[f32; 2]>) =
-                    obs.iter().map(|o| (mesh[nearest(w, o).0], *o)).unzip();
-                let outside = (COVERAGE_OUTSIDE_M / radius[i]).powi(2);
+                let (w_nn, obs_nn) = (in_plane_index(w)?, in_plane_index(obs)?);
+                let (mut from, mut to): (Vec<[f32; 2]>, Vec<[f32; 2]>) = obs
+                    .iter()
+                    .map(|o| (mesh[w_nn.nearest([o[0], o[1], 0.0]).0], *o))
+                    .unzip();
+                let outside = f64::from(COVERAGE_OUTSIDE_M / radius[i]);
                 for (k, q) in w.iter().enumerate() {
-                    let (j, d2) = nearest(obs, q);
-                    if d2 > outside {
+                    let (j, d) = obs_nn.nearest([q[0], q[1], 0.0]);
+                    if d > outside {
                         from.push(mesh[k]);
                         to.push(obs[j]);
                     }
@@ -434,6 +441,11 @@ pub(super) fn apply_fits(
         .flat_map(|i| fits[i].apply(&points[i * n..(i + 1) * n]))
         .collect();
     rows(&moved, b, dev)
+}
+
+/// A nearest-neighbour index over plane coordinates (as points of the z = 0 plane).
+fn in_plane_index(points: &[[f32; 2]]) -> Result<NearestNeighbors> {
+    NearestNeighbors::new(&points.iter().map(|p| [p[0], p[1], 0.0]).collect::<Vec<_>>())
 }
 
 #[cfg(test)]

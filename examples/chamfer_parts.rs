@@ -13,7 +13,7 @@ mod common;
 use anyhow::{Context, Result};
 use clap::Parser;
 use gaptdar::data::Dataset;
-use gaptdar::geom::knn::NearestNeighbors;
+use gaptdar::metrics::chamfer_directed;
 use gaptdar::models::load_tracker_with;
 use gaptdar::track::track_video;
 use std::path::PathBuf;
@@ -44,12 +44,6 @@ fn main() -> std::process::ExitCode {
     common::run(try_main)
 }
 
-/// Mean distance from each point of `from` to its nearest point of `to`, metres.
-fn directed(from: &[[f32; 3]], to: &[[f32; 3]]) -> Result<f64> {
-    let nn = NearestNeighbors::new(to)?;
-    Ok(from.iter().map(|&p| nn.nearest(p).1).sum::<f64>() / from.len() as f64)
-}
-
 fn try_main() -> Result<()> {
     let args = Args::parse();
     let device = common::device(args.cpu)?;
@@ -66,8 +60,8 @@ fn try_main() -> Result<()> {
             for v in ds.videos() {
                 let run = track_video(&ds, v, tracker.as_mut(), &opts)?;
                 for (f, r) in run.frames.iter().zip(&run.records) {
-                    acc += directed(&f.prediction.mesh_points, &f.gt_mesh_points)?;
-                    comp += directed(&f.gt_mesh_points, &f.prediction.mesh_points)?;
+                    acc += chamfer_directed(&f.prediction.mesh_points, &f.gt_mesh_points)?;
+                    comp += chamfer_directed(&f.gt_mesh_points, &f.prediction.mesh_points)?;
                     corr += r.d_corr;
                     frames += 1;
                 }

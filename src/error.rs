@@ -1,6 +1,7 @@
 //! The crate's error type. Every fallible public function returns [`Result`].
 
-use std::path::PathBuf;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 
 /// Everything that can go wrong in gaptdar, each variant naming its cause (and the path, where there is one).
 #[derive(Debug, thiserror::Error)]
@@ -168,5 +169,46 @@ impl Error {
     }
     pub(crate) fn invalid(msg: impl Into<String>) -> Self {
         Error::InvalidInput(msg.into())
+    }
+
+    /// `Ok` when the tensors `found` (name → shape) are exactly those `expected` and `unknown` is empty; else an
+    /// [`Error::WeightsMismatch`] naming `path` and, sorted by name, every missing tensor, every unexpected one
+    /// (`found`'s extras and `unknown`) and every mis-shaped one.
+    pub fn check_weight_shapes(
+        path: &Path,
+        expected: &BTreeMap<String, Vec<usize>>,
+        found: &BTreeMap<String, Vec<usize>>,
+        unknown: Vec<String>,
+    ) -> Result<()> {
+        let missing: Vec<String> = expected
+            .keys()
+            .filter(|k| !found.contains_key(*k))
+            .cloned()
+            .collect();
+        let mut unexpected: Vec<String> = found
+            .keys()
+            .filter(|k| !expected.contains_key(*k))
+            .cloned()
+            .chain(unknown)
+            .collect();
+        unexpected.sort();
+        let mis_shaped: Vec<(String, Vec<usize>, Vec<usize>)> = expected
+            .iter()
+            .filter_map(|(k, e)| {
+                found
+                    .get(k)
+                    .filter(|f| *f != e)
+                    .map(|f| (k.clone(), e.clone(), f.clone()))
+            })
+            .collect();
+        if missing.is_empty() && unexpected.is_empty() && mis_shaped.is_empty() {
+            return Ok(());
+        }
+        Err(Error::WeightsMismatch {
+            path: path.to_path_buf(),
+            missing,
+            unexpected,
+            mis_shaped,
+        })
     }
 }

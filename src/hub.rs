@@ -238,34 +238,7 @@ pub fn check_weights(varmap: &VarMap, path: &Path) -> Result<()> {
         .map(|(n, v)| (n.clone(), v.as_tensor().dims().to_vec()))
         .collect();
     drop(data);
-    let missing: Vec<String> = expected
-        .keys()
-        .filter(|k| !found.contains_key(*k))
-        .cloned()
-        .collect();
-    let unexpected: Vec<String> = found
-        .keys()
-        .filter(|k| !expected.contains_key(*k))
-        .cloned()
-        .collect();
-    let mis_shaped: Vec<(String, Vec<usize>, Vec<usize>)> = expected
-        .iter()
-        .filter_map(|(k, e)| {
-            found
-                .get(k)
-                .filter(|f| *f != e)
-                .map(|f| (k.clone(), e.clone(), f.clone()))
-        })
-        .collect();
-    if missing.is_empty() && unexpected.is_empty() && mis_shaped.is_empty() {
-        return Ok(());
-    }
-    Err(Error::WeightsMismatch {
-        path: path.to_path_buf(),
-        missing,
-        unexpected,
-        mis_shaped,
-    })
+    Error::check_weight_shapes(path, &expected, &found, Vec::new())
 }
 
 /// [`check_weights`], then copies the stored values into the variables.

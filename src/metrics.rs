@@ -80,11 +80,15 @@ pub fn d_chamfer(pred: &[[f32; 3]], gt: &[[f32; 3]]) -> Result<f64> {
     if pred.iter().flatten().any(|x| !x.is_finite()) {
         return Ok(f64::NAN);
     }
-    let directed = |from: &[[f32; 3]], to: &[[f32; 3]]| -> Result<f64> {
-        let nn = NearestNeighbors::new(to)?;
-        Ok(from.iter().map(|&p| nn.nearest(p).1).sum::<f64>() / from.len() as f64)
-    };
-    Ok(0.5 * (directed(pred, gt)? + directed(gt, pred)?))
+    Ok(0.5 * (chamfer_directed(pred, gt)? + chamfer_directed(gt, pred)?))
+}
+
+/// One direction of [`d_chamfer`]: the mean distance (metres) from each point of `from` to its nearest point of
+/// `to` (finite points; `from` non-empty). `chamfer_directed(pred, gt)` is D_chamf's accuracy term,
+/// `chamfer_directed(gt, pred)` its completeness term.
+pub fn chamfer_directed(from: &[[f32; 3]], to: &[[f32; 3]]) -> Result<f64> {
+    let nn = NearestNeighbors::new(to)?;
+    Ok(from.iter().map(|&p| nn.nearest(p).1).sum::<f64>() / from.len() as f64)
 }
 
 /// A@t: the fraction of frames whose `D_corr ≤ t`; NaN frames count as failures.

@@ -134,36 +134,15 @@ pub fn check_against(
     expected: &HashMap<String, Vec<usize>>,
     unknown: Vec<String>,
 ) -> Result<()> {
-    let mut missing: Vec<String> = expected
-        .keys()
-        .filter(|k| !ours.contains_key(*k))
-        .cloned()
-        .collect();
-    missing.sort();
-    let mut unexpected: Vec<String> = ours
-        .keys()
-        .filter(|k| !expected.contains_key(*k))
-        .cloned()
-        .chain(unknown)
-        .collect();
-    unexpected.sort();
-    let mut mis_shaped: Vec<(String, Vec<usize>, Vec<usize>)> = ours
+    let found: BTreeMap<String, Vec<usize>> = ours
         .iter()
-        .filter_map(|(k, t)| {
-            let want = expected.get(k)?;
-            (want.as_slice() != t.dims()).then(|| (k.clone(), want.clone(), t.dims().to_vec()))
-        })
+        .map(|(k, t)| (k.clone(), t.dims().to_vec()))
         .collect();
-    mis_shaped.sort();
-    if missing.is_empty() && unexpected.is_empty() && mis_shaped.is_empty() {
-        return Ok(());
-    }
-    Err(Error::WeightsMismatch {
-        path: path.to_path_buf(),
-        missing,
-        unexpected,
-        mis_shaped,
-    })
+    let expected: BTreeMap<String, Vec<usize>> = expected
+        .iter()
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    Error::check_weight_shapes(path, &expected, &found, unknown)
 }
 
 /// The bytes of the stored (uncompressed, as `torch.save` writes them) entry of a zip archive whose name ends in

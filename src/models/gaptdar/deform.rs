@@ -174,10 +174,11 @@ impl GaptDar {
             None
         };
         let (theta, fm) = self.tps_theta(&sw2, &sm2, point_nocs, queries, spn.as_ref(), train)?;
-        let theta = match self.cfg.inference.coverage_iters {
-            0 => theta,
-            _ if train => theta,
-            iters => self.coverage_fit(&sw2, &sm2, theta, iters, &radius)?,
+        let iters = self.cfg.inference.coverage_iters;
+        let theta = if train || iters == 0 {
+            theta
+        } else {
+            self.coverage_fit(&sw2, &sm2, theta, iters, &radius)?
         };
         // (B, M, 2), normalised observed-plane coordinates
         let warped = self.tps.warp(&sm2, &theta)?;
@@ -300,6 +301,13 @@ impl GaptDar {
         let g2 = self.cfg.tps_grid * self.cfg.tps_grid;
         let ridge = f64::from(self.cfg.tps_fit_ridge).max(1e-3);
         let (observed, mesh) = (to_rows2(sw2)?, to_rows2(sm2)?);
+        if observed.iter().flatten().any(|v| !v.is_finite()) {
+            return Ok(theta);
+        }
+        // The observed points do not move: one index per element for every round.
+        let observed_nn = (0..b)
+            .map(|i| in_plane_index(&observed[i * n..(i + 1) * n]))
+            .collect::<Result<Vec<_>>>()?;
         let mut theta = theta.detach().flatten_all()?.to_vec1::<f32>()?;
         for _ in 0..iters {
             let warped = to_rows2(
@@ -308,19 +316,14 @@ impl GaptDar {
                     .warp(sm2, &Tensor::from_slice(&theta, (b, g2, 2), &self.device)?)?,
             )?;
             // A non-finite warp (non-finite input) is left as it is: the frame's prediction reports it.
-            if warped
-                .iter()
-                .chain(&observed)
-                .flatten()
-                .any(|v| !v.is_finite())
-            {
+            if warped.iter().flatten().any(|v| !v.is_finite()) {
                 break;
             }
             let mut next = Vec::with_capacity(theta.len());
             for i in 0..b {
                 let (w, obs) = (&warped[i * m..(i + 1) * m], &observed[i * n..(i + 1) * n]);
                 let mesh = &mesh[i * m..(i + 1) * m];
-                let (w_nn, obs_nn) = (in_plane_index(w)?, in_plane_index(obs)?);
+                let (w_nn, obs_nn) = (in_plane_index(w)?, &observed_nn[i]);
                 let (mut from, mut to): (Vec<[f32; 2]>, Vec<[f32; 2]>) = obs
                     .iter()
                     .map(|o| (mesh[w_nn.nearest([o[0], o[1], 0.0]).0], *o))

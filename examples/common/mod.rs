@@ -20,6 +20,8 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 /// no backtrace — set `GAPTDAR_BACKTRACE=1` for one) and exit code 1. `RUST_BACKTRACE` alone does not turn user
 /// errors into backtraces (anyhow would print one whenever it is set); panics still honour it.
 pub fn run(body: impl FnOnce() -> Result<()>) -> std::process::ExitCode {
+    keep_freed_memory();
+    one_candle_thread();
     match body() {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
@@ -29,6 +31,31 @@ pub fn run(body: impl FnOnce() -> Result<()>) -> std::process::ExitCode {
             }
             std::process::ExitCode::FAILURE
         }
+    }
+}
+
+/// `CANDLE_NUM_THREADS=1` unless set: candle's element-wise pool busy-waits between ops, and `.cargo/config.toml`
+/// sets it only for what runs through cargo. A binary run directly (a stripped example on another machine) took
+/// 16.0 s for a GarmentTracking `tiny` step without it and 3.4 s with it, beside a training run (docs/benchmarks.md,
+/// "Second profile for issue 16"). Called first in `main`, before candle creates its pool.
+fn one_candle_thread() {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
+}
+
+/// mimalloc's `mi_option_purge_delay` (index 15 of `mi_option_e` in mimalloc v3's `mimalloc.h`; libmimalloc-sys
+/// 0.1.49 names no constant for it).
+const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+
+/// Tells mimalloc never to hand freed memory back to the kernel (`purge_delay = -1`) unless `MIMALLOC_PURGE_DELAY`
+/// is set: a training step frees and reallocates the same large buffers every step, and purged pages come back as
+/// fresh (transparent huge) pages the kernel zeroes — 23 % of a GarmentTracking `tiny` step in `perf`, and the step
+/// 30 % faster without it, for 5 % more peak RSS (docs/benchmarks.md, "Second profile for issue 16").
+fn keep_freed_memory() {
+    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
+        // SAFETY: mi_option_set only stores the option's value; it is safe to call at any time.
+        unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
     }
 }
 

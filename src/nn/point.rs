@@ -46,6 +46,22 @@ impl SharedMlp {
         plain_last: bool,
         vb: VarBuilder,
     ) -> Result<Self> {
+        Self::build(channels, order, plain_last, false, vb)
+    }
+
+    /// As [`SharedMlp::new`] with a plain last layer whose weight and bias start at zero, so that a freshly
+    /// initialised block outputs exactly zero (a residual head that starts at its prior). Loading ignores it.
+    pub fn new_zero_last(channels: &[usize], order: MlpOrder, vb: VarBuilder) -> Result<Self> {
+        Self::build(channels, order, true, true, vb)
+    }
+
+    fn build(
+        channels: &[usize],
+        order: MlpOrder,
+        plain_last: bool,
+        zero_last: bool,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         if channels.len() < 2 || channels.contains(&0) {
             return Err(Error::Config(format!("bad MLP channels {channels:?}")));
         }
@@ -55,22 +71,16 @@ impl SharedMlp {
             let (cin, cout) = (channels[i], channels[i + 1]);
             let vb = vb.pp(format!("layers.{i}"));
             let bound = 1.0 / (cin as f64).sqrt();
-            let w = vb.get_with_hints(
-                (cout, cin),
-                "weight",
+            let init = if zero_last && i == n - 1 {
+                Init::Const(0.0)
+            } else {
                 Init::Uniform {
                     lo: -bound,
                     up: bound,
-                },
-            )?;
-            let b = vb.get_with_hints(
-                cout,
-                "bias",
-                Init::Uniform {
-                    lo: -bound,
-                    up: bound,
-                },
-            )?;
+                }
+            };
+            let w = vb.get_with_hints((cout, cin), "weight", init)?;
+            let b = vb.get_with_hints(cout, "bias", init)?;
             let bn = if plain_last && i == n - 1 {
                 None
             } else {

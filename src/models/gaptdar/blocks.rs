@@ -66,10 +66,23 @@ pub(super) struct VoteNet {
 }
 
 impl VoteNet {
-    pub(super) fn new(cin: usize, [h1, h2]: [usize; 2], vb: VarBuilder) -> Result<Self> {
+    /// `zero_init`: the last layer starts at zero, so that fresh votes are the prior normal, a zero offset and a
+    /// 0.5 heat ([`super::Config::vote_zero_init`]).
+    pub(super) fn new(
+        cin: usize,
+        [h1, h2]: [usize; 2],
+        zero_init: bool,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let channels = [2 * h1, h2, 7];
+        let head = if zero_init {
+            SharedMlp::new_zero_last(&channels, MlpOrder::BnRelu, vb.pp("head"))?
+        } else {
+            SharedMlp::new(&channels, MlpOrder::BnRelu, true, vb.pp("head"))?
+        };
         Ok(Self {
             local: SharedMlp::new(&[cin, h1], MlpOrder::BnRelu, false, vb.pp("local"))?,
-            head: SharedMlp::new(&[2 * h1, h2, 7], MlpOrder::BnRelu, true, vb.pp("head"))?,
+            head,
         })
     }
 

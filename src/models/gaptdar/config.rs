@@ -207,6 +207,13 @@ pub struct Config {
     /// (docs/gaptdar.md, "Votes on the SVD normal").
     #[serde(default)]
     pub vote_svd_prior: bool,
+    /// Not in the paper: the voting heads' last layer starts at zero, so that with [`Config::vote_svd_prior`] a
+    /// fresh model votes exactly the SVD plane instead of the SVD normal plus a random residual about as long as the
+    /// normal itself; off (both presets, and absent): the default uniform initialisation. Run G8 measured no effect
+    /// beyond the draw-to-draw spread (docs/gaptdar.md, "Votes start at the prior"). Only training from scratch
+    /// sees it.
+    #[serde(default)]
+    pub vote_zero_init: bool,
     /// Not in the paper: the depth map is a residual on the splatted observed depth, so where the garment is seen
     /// its surface starts exactly there; off: the regressor's map alone (docs/gaptdar.md, "Depth on the observed
     /// depth").
@@ -270,6 +277,7 @@ impl Config {
             tps_fit_ridge: 0.1,
             correlate_aligned: true,
             vote_svd_prior: true,
+            vote_zero_init: false,
             depth_residual: true,
             query_residual: false,
             regressor_hidden: [512, 256],
@@ -296,6 +304,7 @@ impl Config {
             tps_fit_ridge: 0.1,
             correlate_aligned: true,
             vote_svd_prior: true,
+            vote_zero_init: false,
             depth_residual: true,
             query_residual: false,
             regressor_hidden: [128, 64],

@@ -65,6 +65,42 @@ fn svd_prior_adds_each_streams_svd_normal_to_the_normal_votes_only() {
 }
 
 #[test]
+fn zero_initialised_votes_give_each_streams_svd_plane() {
+    let vm = VarMap::new();
+    let mut cfg = Config::tiny();
+    cfg.vote_zero_init = true;
+    let net = GaptDar::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    assert!(net.cfg.vote_svd_prior);
+    let dev = Device::Cpu;
+    let (n, m) = (64, 48);
+    let features = Tensor::randn(0f32, 1.0, (1, n, net.cfg.fusion.feature_dim), &dev).unwrap();
+    let (pts, mesh) = (cloud(n, 0.5, 0.1), cloud(m, -0.2, 0.7));
+    let pos2 = rows(&pts, 1, &dev).unwrap();
+    let aligned = rows(&mesh, 1, &dev).unwrap();
+    let queries = Tensor::rand(0f32, 1.0, (1, m, 3), &dev).unwrap();
+    let votes = net
+        .votes(&features, &pos2, &aligned, &queries, false)
+        .unwrap();
+    for (raw, p) in [(&votes.0, &pts), (&votes.1, &mesh)] {
+        let pt = rows(p, 1, &dev).unwrap();
+        let (normal, _) = vote_plane(&pt, &VoteHeads::from_raw(raw).unwrap()).unwrap();
+        let got: Vec<f32> = normal.flatten_all().unwrap().to_vec1().unwrap();
+        let want = crate::geom::plane::orient_up(Plane::svd(p).unwrap().normal().map(f64::from));
+        let angle = got
+            .iter()
+            .zip(want)
+            .map(|(a, b)| f64::from(*a) * b)
+            .sum::<f64>()
+            .clamp(-1.0, 1.0)
+            .acos();
+        assert!(angle < 1e-3, "voted {got:?} vs SVD {want:?}");
+        // and the offsets and heat logits start at zero
+        let rest: Vec<Vec<Vec<f32>>> = raw.narrow(2, 3, 4).unwrap().to_vec3().unwrap();
+        assert!(rest[0].iter().flatten().all(|x| *x == 0.0));
+    }
+}
+
+#[test]
 fn query_residual_starts_at_zero_and_is_bounded() {
     let vm = VarMap::new();
     let mut cfg = Config::tiny();

@@ -129,8 +129,13 @@ impl GaptDar {
             cfg: cfg.clone(),
             fusion: FusionStage::new(&cfg.fusion, vb.clone())?,
             // observed stream: [fused feature, xyz − centroid]; mesh stream: [aligned xyz − centroid, NOCS]
-            vote_observed: VoteNet::new(f + 3, cfg.vote_hidden, vb.pp("vote_observed"))?,
-            vote_mesh: VoteNet::new(6, cfg.vote_hidden, vb.pp("vote_mesh"))?,
+            vote_observed: VoteNet::new(
+                f + 3,
+                cfg.vote_hidden,
+                cfg.vote_zero_init,
+                vb.pp("vote_observed"),
+            )?,
+            vote_mesh: VoteNet::new(6, cfg.vote_hidden, cfg.vote_zero_init, vb.pp("vote_mesh"))?,
             // (a, b) / radius and the point's NOCS: without the NOCS the correlation sees two silhouettes only
             pointnet_observed: SharedMlp::new(
                 &[5, c1, c2],

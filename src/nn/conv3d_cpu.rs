@@ -3,7 +3,8 @@
 //! In the flattened padded volume, the input row feeding output site `q` through kernel tap `(a, b, c)` is
 //! `q + a·Hp·Wp + b·Wp + c`, so each tap is one GEMM over a *contiguous* block of rows: no im2col buffer and
 //! no gather. Outputs are computed on a "virtual" row range (including a few wrap-around rows that are
-//! dropped), in parallel over row chunks.
+//! dropped), in parallel over row chunks. With the `cuda` feature the same ops run on CUDA tensors
+//! (src/nn/cuda/conv3d.rs: one cuBLAS GEMM per tap).
 
 use candle_core::{CpuStorage, CustomOp2, Layout, Shape, Tensor};
 use rayon::prelude::*;
@@ -231,6 +232,17 @@ impl CustomOp2 for Conv3dValid {
         };
         Ok((st, Shape::from(vec![g.b, d, h, w, g.o])))
     }
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        s1: &candle_core::CudaStorage,
+        l1: &Layout,
+        s2: &candle_core::CudaStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(candle_core::CudaStorage, Shape)> {
+        use super::cuda::conv3d::{conv3d, Conv3dPass};
+        conv3d(Conv3dPass::Forward, &[], s1, l1, s2, l2)
+    }
     fn bwd(
         &self,
         x: &Tensor,
@@ -283,6 +295,17 @@ impl CustomOp2 for Conv3dBwdX {
         };
         Ok((st, Shape::from(self.x_shape.clone())))
     }
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        s1: &candle_core::CudaStorage,
+        l1: &Layout,
+        s2: &candle_core::CudaStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(candle_core::CudaStorage, Shape)> {
+        use super::cuda::conv3d::{conv3d, Conv3dPass};
+        conv3d(Conv3dPass::GradX, &self.x_shape, s1, l1, s2, l2)
+    }
 }
 
 struct Conv3dBwdW {
@@ -312,5 +335,16 @@ impl CustomOp2 for Conv3dBwdW {
             _ => candle_core::bail!("fused conv3d supports f32 and f64"),
         };
         Ok((st, Shape::from(self.w_shape.clone())))
+    }
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        s1: &candle_core::CudaStorage,
+        l1: &Layout,
+        s2: &candle_core::CudaStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(candle_core::CudaStorage, Shape)> {
+        use super::cuda::conv3d::{conv3d, Conv3dPass};
+        conv3d(Conv3dPass::GradW, &self.w_shape, s1, l1, s2, l2)
     }
 }

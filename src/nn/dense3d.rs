@@ -10,7 +10,7 @@ use crate::{Error, Result};
 
 /// Stride-1 3D cross-correlation of `x` (B, C, D, H, W) with `w` (O, C, kd, kh, kw), zero padding `pad` on every
 /// side. Differentiable in `x` and `w`. On the CPU (f32/f64, cubic kernel) it runs a fused GEMM-per-tap kernel on
-/// a channels-last copy; elsewhere [`conv3d_composed`].
+/// a channels-last copy, as on CUDA tensors with the `cuda` feature (cuBLAS); elsewhere [`conv3d_composed`].
 ///
 /// ```
 /// use candle_core::{DType, Device, Tensor};
@@ -24,7 +24,7 @@ use crate::{Error, Result};
 pub fn conv3d(x: &Tensor, w: &Tensor, pad: usize) -> Result<Tensor> {
     let (_, c, d, h, wd) = x.dims5()?;
     let (_, wc, kd, kh, kw) = w.dims5()?;
-    let fused = x.device().is_cpu()
+    let fused = (x.device().is_cpu() || x.device().is_cuda())
         && matches!(x.dtype(), candle_core::DType::F32 | candle_core::DType::F64)
         && x.dtype() == w.dtype()
         && kd == kh

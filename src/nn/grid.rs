@@ -34,7 +34,8 @@ pub fn grid_index(points: &[[f32; 3]], batch: Option<&[u32]>, d: usize) -> Resul
 /// (torch_scatter semantics). `src` is (N, C), `index` has N entries < `size`; the result is (size, C).
 ///
 /// The backward sends `grad[v, c]` to the one point holding the maximum (the first in input order on ties).
-/// Runs a CPU kernel; tensors on other devices are moved to the CPU and back.
+/// Runs a CPU kernel, or with the `cuda` feature a CUDA kernel on CUDA tensors (same result); tensors on other
+/// devices are moved to the CPU and back.
 ///
 /// ```
 /// use candle_core::{Device, Tensor};
@@ -62,7 +63,7 @@ pub fn scatter_max(src: &Tensor, index: &[u32], size: usize) -> Result<Tensor> {
         index: Arc::new(index.to_vec()),
         size,
     };
-    if src.device().is_cpu() {
+    if src.device().is_cpu() || src.device().is_cuda() {
         Ok(src.contiguous()?.apply_op1(op)?)
     } else {
         let dev = src.device().clone();
@@ -144,12 +145,25 @@ impl CustomOp1 for ScatterMax {
         Ok((st, Shape::from((self.size, c))))
     }
 
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        s: &candle_core::CudaStorage,
+        l: &Layout,
+    ) -> candle_core::Result<(candle_core::CudaStorage, Shape)> {
+        super::cuda::grid::scatter_max_fwd(&self.index, self.size, s, l)
+    }
+
     fn bwd(
         &self,
         arg: &Tensor,
         _res: &Tensor,
         grad: &Tensor,
     ) -> candle_core::Result<Option<Tensor>> {
+        #[cfg(feature = "cuda")]
+        if arg.device().is_cuda() {
+            return super::cuda::grid::scatter_max_bwd(arg, grad, &self.index, self.size).map(Some);
+        }
         let (n, c) = arg.dims2()?;
         let am = match arg.dtype() {
             DType::F32 => argmax(

@@ -10,6 +10,8 @@ pub mod attention;
 pub mod bins;
 pub mod chamfer;
 mod conv3d_cpu;
+#[cfg(feature = "cuda")]
+mod cuda;
 pub mod dense3d;
 pub mod grid;
 pub mod grid2d;

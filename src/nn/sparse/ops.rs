@@ -1,5 +1,6 @@
 //! The sparse convolution kernels: a composed candle path (index_select → matmul → index_add, any device) and a
-//! fused CPU path (a [`candle_core::CustomOp2`] with its own backward: gather → one GEMM per offset → scatter).
+//! fused CPU path (a [`candle_core::CustomOp2`] with its own backward: gather → one GEMM per offset → scatter),
+//! whose `cuda_fwd` (src/nn/cuda/sparse.rs, the `cuda` feature) runs the same steps with cuBLAS.
 
 use std::sync::Arc;
 
@@ -12,12 +13,12 @@ use crate::{Error, Result};
 /// Which implementation a sparse conv runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum ConvPath {
-    /// Fused on CPU tensors of dtype f32/f64, composed elsewhere.
+    /// Fused on CPU (and, with the `cuda` feature, CUDA) tensors of dtype f32/f64, composed elsewhere.
     #[default]
     Auto,
     /// Always the composed candle ops (differentiable on every device; materialises a (pairs, C) gather).
     Composed,
-    /// Always the fused CPU op (errors on other devices).
+    /// Always the fused op (errors on devices other than the CPU and CUDA).
     Fused,
 }
 
@@ -52,14 +53,15 @@ pub fn sparse_conv(
             "sparse conv: features and weight dtypes differ",
         ));
     }
-    let fused_ok = x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64);
+    let fused_ok = (x.device().is_cpu() || x.device().is_cuda())
+        && matches!(x.dtype(), DType::F32 | DType::F64);
     let use_fused = match path {
         ConvPath::Auto => fused_ok,
         ConvPath::Composed => false,
         ConvPath::Fused => {
             if !fused_ok {
                 return Err(Error::invalid(
-                    "fused sparse conv needs f32/f64 tensors on the CPU",
+                    "fused sparse conv needs f32/f64 tensors on the CPU or a CUDA device",
                 ));
             }
             true
@@ -457,6 +459,17 @@ impl CustomOp2 for SparseConvOp {
         Ok((st, Shape::from((n_out, cout))))
     }
 
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        s1: &candle_core::CudaStorage,
+        l1: &Layout,
+        s2: &candle_core::CudaStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(candle_core::CudaStorage, Shape)> {
+        crate::nn::cuda::sparse::conv(&self.map, self.dir, self.transposed_w, s1, l1, s2, l2)
+    }
+
     fn bwd(
         &self,
         x: &Tensor,
@@ -531,5 +544,16 @@ impl CustomOp2 for WeightGradOp {
             _ => candle_core::bail!("fused sparse conv supports f32 and f64 only"),
         };
         Ok((st, Shape::from((k, ca, cb))))
+    }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        s1: &candle_core::CudaStorage,
+        l1: &Layout,
+        s2: &candle_core::CudaStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(candle_core::CudaStorage, Shape)> {
+        crate::nn::cuda::sparse::weight_grad(&self.map, self.dir, self.transposed_w, s1, l1, s2, l2)
     }
 }

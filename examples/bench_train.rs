@@ -9,7 +9,7 @@
 mod common;
 
 use anyhow::Result;
-use candle_core::{DType, Device};
+use candle_core::DType;
 use candle_nn::{Optimizer, VarBuilder, VarMap};
 use clap::Parser;
 use gaptdar::contracts::{PairBatch, Trainable};
@@ -40,6 +40,9 @@ struct Args {
     /// A VR-Folding-layout root; default: one generated folding video.
     #[arg(long)]
     data: Option<PathBuf>,
+    /// Run on the CPU even when built with CUDA (default: the GPU when there is one).
+    #[arg(long)]
+    cpu: bool,
 }
 
 fn main() -> std::process::ExitCode {
@@ -70,7 +73,7 @@ fn try_main() -> Result<()> {
             Dataset::open(&tmp)?
         }
     };
-    let dev = Device::Cpu;
+    let dev = common::device(args.cpu)?;
     let varmap = VarMap::new();
     let model = GarmentTracking::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev))?;
     let mut opt = candle_nn::AdamW::new(varmap.all_vars(), Default::default())?;
@@ -91,8 +94,11 @@ fn try_main() -> Result<()> {
         }
         let t1 = Instant::now();
         let (loss, _) = model.loss(&batch)?;
+        // GPU kernels run asynchronously: wait for them before reading the clock (a no-op on the CPU)
+        dev.synchronize()?;
         let t2 = Instant::now();
         opt.backward_step(&loss)?;
+        dev.synchronize()?;
         let t3 = Instant::now();
         if step >= 2 {
             t_data += (t1 - t0).as_secs_f64();

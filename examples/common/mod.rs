@@ -66,15 +66,38 @@ pub fn progress(len: u64, unit: &str, prefix: impl Into<String>) -> Result<indic
     Ok(bar)
 }
 
-/// The GPU when the crate is built with CUDA and one is present (unless `cpu`), else the CPU; printed once.
+/// The GPU when the crate is built with CUDA and one is present (unless `cpu`), else the CPU; printed once, as the
+/// example's first line (`device: …`, with the reason when a CUDA build falls back to the CPU).
 pub fn device(cpu: bool) -> Result<Device> {
-    let dev = if cpu {
-        Device::Cpu
+    let (dev, note) = if cpu {
+        (Device::Cpu, None)
     } else {
-        Device::cuda_if_available(0).context("probing for a CUDA device")?
+        gpu_or_cpu()
     };
-    eprintln!("device: {}", describe(&dev));
+    match note {
+        Some(why) => eprintln!("device: {} (no CUDA device: {why})", describe(&dev)),
+        None => eprintln!("device: {}", describe(&dev)),
+    }
     Ok(dev)
+}
+
+/// CUDA device 0, or the CPU and why not. candle's `Device::cuda_if_available` fails rather than falling back when
+/// the crate is built with CUDA on a machine without a GPU (or without a driver), hence the explicit probe.
+#[cfg(feature = "cuda")]
+fn gpu_or_cpu() -> (Device, Option<String>) {
+    match Device::new_cuda(0) {
+        Ok(d) => (d, None),
+        Err(e) => (
+            Device::Cpu,
+            Some(e.to_string().lines().next().unwrap_or("").to_string()),
+        ),
+    }
+}
+
+/// Without the `cuda` feature there is no GPU to probe.
+#[cfg(not(feature = "cuda"))]
+fn gpu_or_cpu() -> (Device, Option<String>) {
+    (Device::Cpu, None)
 }
 
 /// A device in words, for the first line of the examples and the model cards' hardware row.
@@ -84,9 +107,25 @@ pub fn describe(dev: &Device) -> String {
             1 => "CPU, 1 thread".to_string(),
             n => format!("CPU, {n} threads"),
         },
-        Device::Cuda(_) => "CUDA GPU 0".to_string(),
+        Device::Cuda(d) => cuda_name(d),
         Device::Metal(_) => "Metal GPU 0".to_string(),
     }
+}
+
+/// "CUDA GPU 0 (NVIDIA H100 80GB HBM3)": the name the driver reports.
+#[cfg(feature = "cuda")]
+fn cuda_name(d: &candle_core::CudaDevice) -> String {
+    let ctx = d.cuda_stream().context().clone();
+    match ctx.name() {
+        Ok(name) => format!("CUDA GPU {} ({name})", ctx.ordinal()),
+        Err(_) => format!("CUDA GPU {}", ctx.ordinal()),
+    }
+}
+
+/// Without the `cuda` feature no CUDA device exists (candle's placeholder type).
+#[cfg(not(feature = "cuda"))]
+fn cuda_name<T>(_: &T) -> String {
+    "CUDA GPU 0".to_string()
 }
 
 /// A library enum as a clap value: its variants from the library's own list, its names from the library.

@@ -54,8 +54,16 @@ _gaptdar_cuda_main() {
             src="${spec%%:*}"; lib="${spec#*:}"; lib="${lib%%:*}"; soname="${spec##*:}"
             # One `int f(void) { return 100; }` per name: the ABI only needs the symbol to link; 100 is
             # CUDA_ERROR_NO_DEVICE for the driver and a failure status for the other libraries.
+            # The driver's two error-text functions answer with a text, so that the error a caller prints says
+            # what happened.
             grep -ho 'load::<_F>("[A-Za-z0-9_]*")' "$cudarc/$src"/sys/*.rs | sed 's/.*("\(.*\)")/\1/' | sort -u \
+                | grep -vxE 'cuGetErrorString|cuGetErrorName' \
                 | awk '{ print "int " $1 "(void) { return 100; }" }' >"$stubs/$lib.c"
+            if [ "$lib" = cuda ]; then
+                printf '%s\n' \
+                    'int cuGetErrorString(int e, const char **s) { *s = "no CUDA driver (gaptdar link-time stub libcuda)"; return 0; }' \
+                    'int cuGetErrorName(int e, const char **s) { *s = "CUDA_ERROR_NO_DEVICE"; return 0; }' >>"$stubs/$lib.c"
+            fi
             [ -s "$stubs/$lib.c" ] || { echo "cuda-toolchain: no symbols found for $lib in $cudarc/$src" >&2; return 1; }
             gcc -shared -fPIC -w -Wl,-soname,"$soname" -o "$stubs/lib$lib.so" "$stubs/$lib.c" || return 1
             ln -sf "lib$lib.so" "$stubs/$soname"

@@ -52,6 +52,9 @@ struct Args {
     /// Also write the rows as JSON.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Run on the CPU even when built with CUDA (default: the GPU when there is one).
+    #[arg(long)]
+    cpu: bool,
     /// Run one case in this process (what the parent passes its children): MODEL:PRESET:PHASE.
     #[arg(long, hide = true)]
     child: Option<String>,
@@ -76,6 +79,8 @@ struct Row {
     frames_per_s: Option<f64>,
     /// Peak resident set of the child process (`VmHWM`), MiB.
     peak_rss_mib: f64,
+    /// What it ran on (`common::describe`).
+    device: String,
 }
 
 fn main() -> std::process::ExitCode {
@@ -110,6 +115,8 @@ fn try_main() -> Result<()> {
 
 fn parent(args: &Args, root: &Path) -> Result<()> {
     let exe = std::env::current_exe()?;
+    // the first line names the device the children will use (each child probes it again for itself)
+    let _device = common::device(args.cpu)?;
     let mut rows = Vec::new();
     println!("| model | preset | phase | points / queries | batch | data | forward | backward + AdamW | step | tracking | peak RSS |");
     println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
@@ -136,6 +143,9 @@ fn parent(args: &Args, root: &Path) -> Result<()> {
                 }
                 if let Some(s) = args.steps {
                     cmd.arg("--steps").arg(s.to_string());
+                }
+                if args.cpu {
+                    cmd.arg("--cpu");
                 }
                 let out = cmd.output()?;
                 let stdout = String::from_utf8_lossy(&out.stdout);
@@ -210,7 +220,7 @@ fn child(args: &Args, case: &str) -> Result<Row> {
     };
     let root = args.data.as_ref().context("--child needs --data")?;
     let ds = Dataset::open(root)?;
-    let dev = Device::Cpu;
+    let dev = common::device(args.cpu)?;
     let varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
     let case = Case {
@@ -221,6 +231,7 @@ fn child(args: &Args, case: &str) -> Result<Row> {
         batch: args.batch_size.unwrap_or(if paper { 1 } else { 4 }),
         steps: args.steps.unwrap_or(if paper { 1 } else { 4 }),
         frames: args.frames,
+        device: dev.clone(),
     };
     match model.parse::<ModelKind>()? {
         ModelKind::GarmentTracking => {
@@ -265,6 +276,7 @@ struct Case<'a> {
     batch: usize,
     steps: usize,
     frames: usize,
+    device: Device,
 }
 
 impl Case<'_> {
@@ -288,6 +300,7 @@ impl Case<'_> {
             step_s: None,
             frames_per_s: None,
             peak_rss_mib: 0.0,
+            device: common::describe(&self.device),
         };
         if self.phase.starts_with("track") {
             model.set_surface_extraction(self.phase == "track-surface");
@@ -321,8 +334,11 @@ impl Case<'_> {
                 }
                 let t1 = Instant::now();
                 let (loss, _) = model.loss(&batch)?;
+                // GPU kernels run asynchronously: wait for them before reading the clock (a no-op on the CPU)
+                self.device.synchronize()?;
                 let t2 = Instant::now();
                 opt.backward_step(&loss)?;
+                self.device.synchronize()?;
                 let t3 = Instant::now();
                 if step >= warmup {
                     t_data += (t1 - t0).as_secs_f64();

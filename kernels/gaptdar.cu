@@ -13,16 +13,25 @@
 
 // out[vox[v]·c + ch] = src[best·c + ch], best = the first point of voxel v holding the maximum (strict >, as the CPU
 // kernel), for each (occupied voxel v, channel ch). `out` is zeroed beforehand (empty voxels stay 0).
+// The point of voxel v whose channel ch is largest, the first on ties (the CPU op's rule): one place for the
+// forward and the backward, so both always pick the same winner.
+template <typename T>
+__device__ uint32_t voxel_argmax(const T *src, const uint32_t *start, const uint32_t *pts, uint32_t v, uint32_t c,
+                                 uint32_t ch) {
+    uint32_t best = pts[start[v]];
+    for (uint32_t j = start[v] + 1; j < start[v + 1]; ++j) {
+        const uint32_t p = pts[j];
+        if (src[(size_t)p * c + ch] > src[(size_t)best * c + ch]) best = p;
+    }
+    return best;
+}
+
 template <typename T>
 __device__ void scatter_max_fwd(const T *src, const uint32_t *vox, const uint32_t *start, const uint32_t *pts,
                                 uint32_t nvox, uint32_t c, T *out) {
     GRID_STRIDE(i, nvox * c) {
         const uint32_t v = i / c, ch = i % c;
-        uint32_t best = pts[start[v]];
-        for (uint32_t j = start[v] + 1; j < start[v + 1]; ++j) {
-            const uint32_t p = pts[j];
-            if (src[(size_t)p * c + ch] > src[(size_t)best * c + ch]) best = p;
-        }
+        const uint32_t best = voxel_argmax(src, start, pts, v, c, ch);
         out[(size_t)vox[v] * c + ch] = src[(size_t)best * c + ch];
     }
 }
@@ -33,11 +42,7 @@ __device__ void scatter_max_bwd(const T *src, const uint32_t *vox, const uint32_
                                 uint32_t nvox, uint32_t c, const T *grad, T *grad_src) {
     GRID_STRIDE(i, nvox * c) {
         const uint32_t v = i / c, ch = i % c;
-        uint32_t best = pts[start[v]];
-        for (uint32_t j = start[v] + 1; j < start[v + 1]; ++j) {
-            const uint32_t p = pts[j];
-            if (src[(size_t)p * c + ch] > src[(size_t)best * c + ch]) best = p;
-        }
+        const uint32_t best = voxel_argmax(src, start, pts, v, c, ch);
         grad_src[(size_t)best * c + ch] = grad[(size_t)vox[v] * c + ch];
     }
 }

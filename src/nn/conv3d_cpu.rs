@@ -11,39 +11,68 @@ use rayon::prelude::*;
 
 use super::sparse::ops::{gemm_into, Elem, Mat};
 
+/// The geometry of one fused conv3d: padded input (B, Dp, Hp, Wp, C), weight (O, C, k, k, k). Shared with the
+/// CUDA ops (src/nn/cuda/conv3d.rs), which add their own row counts and bounds.
 #[derive(Clone, Copy)]
-struct Geo {
-    b: usize,
-    dp: usize,
-    hp: usize,
-    wp: usize,
-    c: usize,
-    o: usize,
-    k: usize,
+pub(crate) struct Geo {
+    pub(crate) b: usize,
+    pub(crate) dp: usize,
+    pub(crate) hp: usize,
+    pub(crate) wp: usize,
+    pub(crate) c: usize,
+    pub(crate) o: usize,
+    pub(crate) k: usize,
 }
 
 impl Geo {
-    fn out(&self) -> (usize, usize, usize) {
+    /// From the padded input (B, Dp, Hp, Wp, C) and weight (O, C, k, k, k) shapes; fails unless they fit.
+    pub(crate) fn new(x: &Shape, w: &Shape) -> candle_core::Result<Self> {
+        let (b, dp, hp, wp, c) = x.dims5()?;
+        let (o, wc, k, k2, k3) = w.dims5()?;
+        if wc != c || k != k2 || k != k3 || k == 0 || dp < k || hp < k || wp < k {
+            candle_core::bail!("fused conv3d: bad shapes {x:?} {w:?}");
+        }
+        Ok(Geo {
+            b,
+            dp,
+            hp,
+            wp,
+            c,
+            o,
+            k,
+        })
+    }
+    /// Output spatial size (D, H, W).
+    pub(crate) fn out(&self) -> (usize, usize, usize) {
         (
             self.dp + 1 - self.k,
             self.hp + 1 - self.k,
             self.wp + 1 - self.k,
         )
     }
-    fn vol(&self) -> usize {
+    /// Rows of one padded input volume.
+    pub(crate) fn vol(&self) -> usize {
         self.dp * self.hp * self.wp
     }
-    /// Number of virtual output rows.
-    fn l(&self) -> usize {
+    /// Taps per (output, input) channel pair, k³.
+    pub(crate) fn k3(&self) -> usize {
+        self.k * self.k * self.k
+    }
+    /// Number of virtual output rows of one volume.
+    pub(crate) fn l(&self) -> usize {
         let (d, h, w) = self.out();
         ((d - 1) * self.hp + (h - 1)) * self.wp + w
     }
     fn off(&self, a: usize, b: usize, c: usize) -> usize {
         (a * self.hp + b) * self.wp + c
     }
-    fn taps(&self) -> impl Iterator<Item = (usize, usize)> + '_ {
+    /// Row offset of tap `kk` (`kk = (a·k + b)·k + c`) in the flattened padded volume.
+    pub(crate) fn tap_off(&self, kk: usize) -> usize {
         let k = self.k;
-        (0..k * k * k).map(move |kk| (kk, self.off(kk / (k * k), (kk / k) % k, kk % k)))
+        self.off(kk / (k * k), (kk / k) % k, kk % k)
+    }
+    fn taps(&self) -> impl Iterator<Item = (usize, usize)> + '_ {
+        (0..self.k3()).map(move |kk| (kk, self.tap_off(kk)))
     }
 }
 
@@ -53,7 +82,7 @@ fn chunk_rows(l: usize) -> usize {
 
 fn fwd<T: Elem>(x: &[T], w: &[T], g: Geo) -> Vec<T> {
     let (d, h, wd) = g.out();
-    let (l, k3, c, o) = (g.l(), g.k * g.k * g.k, g.c, g.o);
+    let (l, k3, c, o) = (g.l(), g.k3(), g.c, g.o);
     let cr = chunk_rows(l);
     let mut out = vec![T::default(); g.b * d * h * wd * o];
     for bi in 0..g.b {
@@ -110,7 +139,7 @@ fn virtual_grad<T: Elem>(gr: &[T], bi: usize, g: Geo, front: usize, total: usize
 }
 
 fn bwd_x<T: Elem>(gr: &[T], w: &[T], g: Geo) -> Vec<T> {
-    let (k3, c, o, vol) = (g.k * g.k * g.k, g.c, g.o, g.vol());
+    let (k3, c, o, vol) = (g.k3(), g.c, g.o, g.vol());
     let offmax = g.off(g.k - 1, g.k - 1, g.k - 1);
     let cr = chunk_rows(vol);
     let mut gx = vec![T::default(); g.b * vol * c];
@@ -144,7 +173,7 @@ fn bwd_x<T: Elem>(gr: &[T], w: &[T], g: Geo) -> Vec<T> {
 }
 
 fn bwd_w<T: Elem>(x: &[T], gr: &[T], g: Geo) -> Vec<T> {
-    let (k3, c, o, l, vol) = (g.k * g.k * g.k, g.c, g.o, g.l(), g.vol());
+    let (k3, c, o, l, vol) = (g.k3(), g.c, g.o, g.l(), g.vol());
     let gvs: Vec<Vec<T>> = (0..g.b).map(|bi| virtual_grad(gr, bi, g, 0, l)).collect();
     let taps: Vec<(usize, usize)> = g.taps().collect();
     // per tap (C × O) = Σ_b X_tapᵀ · gv
@@ -189,20 +218,7 @@ fn slice<'a, T>(v: &'a [T], l: &Layout) -> candle_core::Result<&'a [T]> {
 }
 
 fn geo(xl: &Layout, wl: &Layout) -> candle_core::Result<Geo> {
-    let (b, dp, hp, wp, c) = xl.shape().dims5()?;
-    let (o, wc, k, k2, k3) = wl.shape().dims5()?;
-    if wc != c || k != k2 || k != k3 || k == 0 || dp < k || hp < k || wp < k {
-        candle_core::bail!("fused conv3d: bad shapes {:?} {:?}", xl.shape(), wl.shape());
-    }
-    Ok(Geo {
-        b,
-        dp,
-        hp,
-        wp,
-        c,
-        o,
-        k,
-    })
+    Geo::new(xl.shape(), wl.shape())
 }
 
 /// (B, Dp, Hp, Wp, C) ⊛ (O, C, k, k, k) → (B, Dp−k+1, Hp−k+1, Wp−k+1, O).

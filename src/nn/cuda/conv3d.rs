@@ -12,61 +12,20 @@ use candle_core::cuda_backend::WrapErr;
 use candle_core::{CudaDevice, CudaStorage, DType, Layout, Shape};
 
 use super::{func, gemm, launch_cfg, same_device, storage, u32_of, view, zeros, Float, GemmArgs};
-
-#[derive(Clone, Copy)]
-struct Geo {
-    b: usize,
-    dp: usize,
-    hp: usize,
-    wp: usize,
-    c: usize,
-    o: usize,
-    k: usize,
-}
+use crate::nn::conv3d_cpu::Geo;
 
 impl Geo {
-    /// From the padded input (B, Dp, Hp, Wp, C) and weight (O, C, k, k, k) shapes.
-    fn new(x: &Shape, w: &Shape) -> candle_core::Result<Self> {
-        let (b, dp, hp, wp, c) = x.dims5()?;
-        let (o, wc, k, k2, k3) = w.dims5()?;
-        if wc != c || k != k2 || k != k3 || k == 0 || dp < k || hp < k || wp < k {
-            candle_core::bail!("fused conv3d: bad shapes {x:?} {w:?}");
-        }
-        let g = Self {
-            b,
-            dp,
-            hp,
-            wp,
-            c,
-            o,
-            k,
-        };
+    /// [`Geo::new`] and the bounds of the CUDA kernels' `u32` arguments.
+    fn checked(x: &Shape, w: &Shape) -> candle_core::Result<Self> {
+        let g = Geo::new(x, w)?;
         // the largest buffer: the gradient rows with their front padding (≤ one more volume)
         u32_of((g.b + 1) * g.vol() * g.c.max(g.o), "conv3d")?;
         u32_of(g.o * g.c * g.k3(), "conv3d")?;
         Ok(g)
     }
-    fn out(&self) -> (usize, usize, usize) {
-        (
-            self.dp + 1 - self.k,
-            self.hp + 1 - self.k,
-            self.wp + 1 - self.k,
-        )
-    }
-    fn vol(&self) -> usize {
-        self.dp * self.hp * self.wp
-    }
-    fn k3(&self) -> usize {
-        self.k * self.k * self.k
-    }
     /// Virtual output rows over all batches: up to the last valid output row of the last batch.
     fn rows(&self) -> usize {
-        let (d, h, w) = self.out();
-        (self.b - 1) * self.vol() + ((d - 1) * self.hp + (h - 1)) * self.wp + w
-    }
-    fn off(&self, kk: usize) -> usize {
-        let k = self.k;
-        ((kk / (k * k)) * self.hp + (kk / k) % k) * self.wp + kk % k
+        (self.b - 1) * self.vol() + self.l()
     }
     fn out_elems(&self) -> usize {
         let (d, h, w) = self.out();
@@ -95,7 +54,7 @@ fn relayout_w<T: Float>(
     let stream = dev.cuda_stream();
     let mut b = stream.launch_builder(&f);
     b.arg(src).arg(&o).arg(&c).arg(&k3).arg(&mut dst);
-    // SAFETY: src and dst hold O·C·k³ elements (Geo::new checked the count fits u32).
+    // SAFETY: src and dst hold O·C·k³ elements (Geo::checked checked the count fits u32).
     unsafe { b.launch(launch_cfg(n as u32)) }.w()?;
     Ok(dst)
 }
@@ -137,7 +96,7 @@ fn fwd<T: Float>(
     let (rows, c, o) = (g.rows(), g.c, g.o);
     let mut virt = zeros::<T>(dev, rows * o)?;
     for kk in 0..g.k3() {
-        let off = g.off(kk);
+        let off = g.tap_off(kk);
         // column-major: virtᵀ (O × rows) += tap (O × C) · X[off..]ᵀ (C × rows)
         let args = GemmArgs {
             transa: false,
@@ -178,12 +137,12 @@ fn bwd_x<T: Float>(
     w: &CudaView<'_, T>,
 ) -> candle_core::Result<CudaSlice<T>> {
     let taps = relayout_w(dev, g, w, true)?;
-    let offmax = g.off(g.k3() - 1);
+    let offmax = g.tap_off(g.k3() - 1);
     let gv = grad_rows(dev, g, gr, offmax)?;
     let (n, c, o) = (g.b * g.vol(), g.c, g.o);
     let mut gx = zeros::<T>(dev, n * c)?;
     for kk in 0..g.k3() {
-        let off = g.off(kk);
+        let off = g.tap_off(kk);
         // dx[q] += gv[q − off] · tapᵀ; column-major: dxᵀ (C × n) += tapᵀ (C × O) · gv[offmax − off..]ᵀ (O × n)
         let args = GemmArgs {
             transa: true,
@@ -213,7 +172,7 @@ fn bwd_w<T: Float>(
     let (rows, c, o) = (g.rows(), g.c, g.o);
     let mut dtaps = zeros::<T>(dev, g.k3() * c * o)?;
     for kk in 0..g.k3() {
-        let off = g.off(kk);
+        let off = g.tap_off(kk);
         // dtap (C × O) = X[off..]ᵀ · gv; column-major: dtapᵀ (O × C) = gvᵀ (O × rows) · X[off..] (rows × C)
         let args = GemmArgs {
             transa: false,
@@ -257,9 +216,9 @@ pub(crate) fn conv3d(
 ) -> candle_core::Result<(CudaStorage, Shape)> {
     let dev = same_device(s1, s2, "fused conv3d")?;
     let g = match pass {
-        Conv3dPass::Forward => Geo::new(l1.shape(), l2.shape())?,
-        Conv3dPass::GradX => Geo::new(&Shape::from(shape), l2.shape())?,
-        Conv3dPass::GradW => Geo::new(l1.shape(), &Shape::from(shape))?,
+        Conv3dPass::Forward => Geo::checked(l1.shape(), l2.shape())?,
+        Conv3dPass::GradX => Geo::checked(&Shape::from(shape), l2.shape())?,
+        Conv3dPass::GradW => Geo::checked(l1.shape(), &Shape::from(shape))?,
     };
     let (d, h, w) = g.out();
     let grad_shape = Shape::from(vec![g.b, d, h, w, g.o]);

@@ -83,49 +83,40 @@ fn device_map(map: &Arc<KernelMap>, dev: &CudaDevice) -> candle_core::Result<Arc
     Ok(m)
 }
 
-/// `dst[j] = src[rows[j]]` for `n` rows of `c` elements.
-fn gather<T: Float>(
+/// Which row kernel [`move_rows`] launches.
+#[derive(Clone, Copy)]
+enum RowMove {
+    /// `dst[j] = src[rows[j]]`.
+    Gather,
+    /// `dst[rows[j]] += src[j]`.
+    ScatterAdd,
+}
+
+/// Moves `n` rows of `c` elements between `src` and `dst` through `rows` ([`RowMove`]).
+fn move_rows<T: Float>(
     dev: &CudaDevice,
+    how: RowMove,
     src: &CudaView<'_, T>,
     rows: &CudaView<'_, u32>,
     n: usize,
     c: usize,
     dst: &mut CudaSlice<T>,
 ) -> candle_core::Result<()> {
-    let work = u32_of(n * c, "sparse conv gather")?;
+    let (kernel, what) = match how {
+        RowMove::Gather => ("gather_rows", "sparse conv gather"),
+        RowMove::ScatterAdd => ("scatter_add_rows", "sparse conv scatter"),
+    };
+    let work = u32_of(n * c, what)?;
     if work == 0 {
         return Ok(());
     }
-    let f = func::<T>(dev, "gather_rows")?;
+    let f = func::<T>(dev, kernel)?;
     let (n32, c32) = (n as u32, c as u32);
     let stream = dev.cuda_stream();
     let mut b = stream.launch_builder(&f);
     b.arg(src).arg(rows).arg(&n32).arg(&c32).arg(dst);
-    // SAFETY: rows holds n indices < src's rows (the kernel map's row counts were checked against the shapes);
-    // dst holds ≥ n·c elements.
-    unsafe { b.launch(launch_cfg(work)) }.w()?;
-    Ok(())
-}
-
-/// `dst[rows[j]] += src[j]` for `n` rows of `c` elements.
-fn scatter_add<T: Float>(
-    dev: &CudaDevice,
-    src: &CudaSlice<T>,
-    rows: &CudaView<'_, u32>,
-    n: usize,
-    c: usize,
-    dst: &mut CudaSlice<T>,
-) -> candle_core::Result<()> {
-    let work = u32_of(n * c, "sparse conv scatter")?;
-    if work == 0 {
-        return Ok(());
-    }
-    let f = func::<T>(dev, "scatter_add_rows")?;
-    let (n32, c32) = (n as u32, c as u32);
-    let stream = dev.cuda_stream();
-    let mut b = stream.launch_builder(&f);
-    b.arg(src).arg(rows).arg(&n32).arg(&c32).arg(dst);
-    // SAFETY: as gather, with the roles of src and dst swapped.
+    // SAFETY: gather: rows holds n indices < src's rows (the kernel map's row counts were checked against the
+    // shapes) and dst holds ≥ n·c elements; scatter-add: the same with the roles of src and dst swapped.
     unsafe { b.launch(launch_cfg(work)) }.w()?;
     Ok(())
 }
@@ -195,13 +186,21 @@ fn conv_t<T: Float>(
             continue;
         }
         let (ins, outs) = dm.pairs(kk, dir);
-        gather(dev, &x, &ins, p, cin, &mut gbuf)?;
+        move_rows(dev, RowMove::Gather, &x, &ins, p, cin, &mut gbuf)?;
         {
             let gv = gbuf.slice(..p * cin);
             let mut rv = rbuf.slice_mut(..p * cout);
             gemm(dev, &g(p), &wk, &gv, T::ZERO, &mut rv)?;
         }
-        scatter_add(dev, &rbuf, &outs, p, cout, &mut out)?;
+        move_rows(
+            dev,
+            RowMove::ScatterAdd,
+            &rbuf.slice(..),
+            &outs,
+            p,
+            cout,
+            &mut out,
+        )?;
     }
     Ok((storage(out, dev), Shape::from((n_out, cout))))
 }
@@ -288,8 +287,8 @@ fn weight_grad_t<T: Float>(
         } else {
             (ins, outs)
         };
-        gather(dev, pt, &pr, p, ca, &mut gp)?;
-        gather(dev, qt, &qr, p, cb, &mut gq)?;
+        move_rows(dev, RowMove::Gather, pt, &pr, p, ca, &mut gp)?;
+        move_rows(dev, RowMove::Gather, qt, &qr, p, cb, &mut gq)?;
         let (pv, qv) = (gp.slice(..p * ca), gq.slice(..p * cb));
         gemm(dev, &args, &qv, &pv, T::ZERO, &mut dst)?;
     }

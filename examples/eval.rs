@@ -4,7 +4,12 @@
 //! cargo run --release --example eval -- --models garmenttracking-shirt,nn-propagation --categories shirt
 //! cargo run --release --example eval -- --models garmenttracking-shirt --data vr_folding.zarr/Tshirt --task folding
 //! cargo run --release --example eval -- --models garmenttracking-shirt --noise 0,1,2,3 --frame-keep 1,0.5,0.25
+//! cargo run --release --example eval -- --models gaptdar,garmenttracking,garmentnets,nn-propagation --categories shirt,pants,top,skirt
 //! ```
+//!
+//! A bare model name (`gaptdar`) stands for its bundled checkpoint of each category (`gaptdar-shirt`, …), and a
+//! checkpoint named `<model>-<category>` is scored only on roots of its category; with several categories Table 1
+//! gets a mean row per model, as the paper's.
 //!
 //! Without `--data`, each category × task gets test videos generated on the fly with a fixed seed (instances the
 //! bundled checkpoints never saw). Writes `out/eval/results.json` (one row per model × category × task ×
@@ -26,6 +31,7 @@ use gaptdar::models::gaptdar::{Deformation, GaptDar, Projection};
 use gaptdar::models::load_tracker_with;
 use gaptdar::track::{track_video, TrackOptions};
 use serde_json::{json, Value};
+use std::collections::BTreeSet;
 use std::path::PathBuf;
 
 #[derive(Parser)]
@@ -37,7 +43,8 @@ struct Args {
     /// Skip GarmentNets' surface reconstruction (marching cubes each frame) and its Chamfer column.
     #[arg(long)]
     no_surfaces: bool,
-    /// Comma-separated checkpoint names or paths, or `nn-propagation` (the non-learned baseline).
+    /// Comma-separated checkpoint names or paths, bare model names (`gaptdar`: its checkpoint of each category), or
+    /// `nn-propagation` (the non-learned baseline).
     #[arg(long, value_delimiter = ',', required = true)]
     models: Vec<String>,
     /// Categories to generate test videos for (without --data).
@@ -121,6 +128,43 @@ enum SplitArg {
     Train,
     /// Every video of the root.
     All,
+}
+
+/// `--models` with each bare model name (`gaptdar`, `garmenttracking`, `garmentnets`) that is not itself a checkpoint
+/// expanded to its bundled checkpoint of every evaluated category (`gaptdar-shirt`, `gaptdar-pants`, …).
+fn model_names(args: &Args) -> Result<Vec<String>> {
+    let families = [
+        gaptdar::models::gaptdar::MODEL_NAME,
+        gaptdar::models::garmenttracking::MODEL_NAME,
+        gaptdar::models::garmentnets::MODEL_NAME,
+    ];
+    let mut categories: Vec<Category> = Vec::new();
+    if args.data.is_empty() {
+        categories.extend(args.categories.iter().map(|c| c.0));
+    } else {
+        for p in &args.data {
+            let ds = Dataset::open(p).with_context(|| format!("opening {}", p.display()))?;
+            categories.extend(ds.category());
+        }
+    }
+    let mut seen = BTreeSet::new();
+    categories.retain(|c| seen.insert(c.slug()));
+    let mut names = Vec::new();
+    for name in &args.models {
+        if families.contains(&name.as_str()) && gaptdar::hub::resolve(name).is_err() {
+            names.extend(categories.iter().map(|c| format!("{name}-{}", c.slug())));
+        } else {
+            names.push(name.clone());
+        }
+    }
+    Ok(names)
+}
+
+/// The category a checkpoint is for, read off its name or folder (`gaptdar-pants` → pants); `None` (evaluated on
+/// every root) for `nn-propagation` and folders not named `<model>-<category>`.
+fn checkpoint_category(name: &str) -> Option<Category> {
+    let last = std::path::Path::new(name).file_name()?.to_str()?;
+    last.rsplit_once('-')?.1.parse().ok()
 }
 
 /// A root to evaluate and what it holds.
@@ -210,8 +254,8 @@ fn try_main() -> Result<()> {
         "--split and --instances select videos of --data roots; generated test videos are all scored"
     );
     let mut variants: Vec<Variant> = Vec::new();
-    for name in &args.models {
-        variants.extend(variants_of(name, args.ablation, &device, &overrides)?);
+    for name in model_names(&args)? {
+        variants.extend(variants_of(&name, args.ablation, &device, &overrides)?);
     }
     let out = common::OutDir::create(&args.out, true)?;
     let roots = roots(&args, out.path())?;
@@ -220,7 +264,8 @@ fn try_main() -> Result<()> {
         eprintln!("model: {} ({})", variant.tracker.name(), variant.name);
         // GarmentNets' marching-cubes surface, scored beside the protocol metrics (no-op for the trackers).
         variant.tracker.set_surface_extraction(!args.no_surfaces);
-        for root in &roots {
+        let own = checkpoint_category(&variant.name);
+        for root in roots.iter().filter(|r| own.is_none_or(|c| c == r.category)) {
             for &noise in &args.noise {
                 for &keep in &args.frame_keep {
                     rows.push(evaluate(&args, &mut variant, root, noise, keep)?);
@@ -443,6 +488,18 @@ fn label(r: &Value) -> String {
     }
 }
 
+/// [`label`] without the row's category suffix (`gaptdar-pants` on pants → `gaptdar`): one name per model across
+/// categories, for the mean row.
+fn family_label(r: &Value) -> String {
+    let m = text(r, "model");
+    let suffix = format!("-{}", text(r, "category"));
+    let m = m.strip_suffix(suffix.as_str()).unwrap_or(m).to_string();
+    match (r["projection"].as_str(), r["deformation"].as_str()) {
+        (Some(p), Some(d)) => format!("{m} ({p}, {d})"),
+        _ => m,
+    }
+}
+
 /// Writes the pictures of the tables into `out` and returns their file names: per category × task a bar chart of
 /// Table 1's errors (noise 0, keep 1) and, where rows hold several noise levels or frame-keep ratios, line charts
 /// of D_corr (solid) and D_nocs (dashed) per model over them (the noise curve at the largest keep ratio, the
@@ -575,32 +632,70 @@ fn tables(rows: &[Value]) -> String {
         .filter(base)
         .map(|r| (r["category"].as_str().unwrap_or("").to_string(), label(r)))
         .collect();
-    keys.dedup();
-    for (c, m) in &keys {
-        let find = |t: &str| {
-            rows.iter()
-                .filter(base)
-                .find(|r| r["category"] == c.as_str() && label(r) == *m && r["task"] == t)
-        };
-        let cell = |r: Option<&Value>, k: &str, pct: bool| match r {
-            Some(r) if pct => format!("{:.1} %", 100.0 * num(r, k)),
-            Some(r) => format!("{:.2}", num(r, k)),
-            None => "—".into(),
-        };
-        let (f, l) = (find("folding"), find("flattening"));
-        md += &format!(
-            "| {c} | {m} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
-            cell(f, "A_3cm", true),
-            cell(f, "A_5cm", true),
-            cell(f, "D_corr_cm", false),
-            cell(f, "D_chamf_cm", false),
-            cell(f, "D_nocs", false),
-            cell(l, "A_5cm", true),
-            cell(l, "A_10cm", true),
-            cell(l, "D_corr_cm", false),
-            cell(l, "D_chamf_cm", false),
-            cell(l, "D_nocs", false),
-        );
+    let mut seen = BTreeSet::new();
+    keys.retain(|k| seen.insert(k.clone()));
+    let categories: Vec<&String> = keys
+        .iter()
+        .map(|(c, _)| c)
+        .collect::<BTreeSet<_>>()
+        .into_iter()
+        .collect();
+    // The paper's mean row: per model, the mean of each cell over the categories (only where every one has it).
+    let mut families: Vec<String> = Vec::new();
+    for r in rows.iter().filter(base) {
+        let f = family_label(r);
+        if !families.contains(&f) {
+            families.push(f);
+        }
+    }
+    let mut lines: Vec<(String, String)> = keys.clone();
+    if categories.len() > 1 {
+        lines.extend(families.into_iter().map(|m| ("mean".to_string(), m)));
+    }
+    const CELLS: [(&str, &str, bool); 10] = [
+        ("folding", "A_3cm", true),
+        ("folding", "A_5cm", true),
+        ("folding", "D_corr_cm", false),
+        ("folding", "D_chamf_cm", false),
+        ("folding", "D_nocs", false),
+        ("flattening", "A_5cm", true),
+        ("flattening", "A_10cm", true),
+        ("flattening", "D_corr_cm", false),
+        ("flattening", "D_chamf_cm", false),
+        ("flattening", "D_nocs", false),
+    ];
+    for (c, m) in &lines {
+        let cells: Vec<String> = CELLS
+            .iter()
+            .map(|&(t, k, pct)| {
+                let values: Vec<f64> = rows
+                    .iter()
+                    .filter(base)
+                    .filter(|r| r["task"] == t)
+                    .filter(|r| {
+                        if c == "mean" {
+                            family_label(r) == *m
+                        } else {
+                            r["category"] == c.as_str() && label(r) == *m
+                        }
+                    })
+                    .map(|r| num(r, k))
+                    .collect();
+                let wanted = if c == "mean" { categories.len() } else { 1 };
+                match values.len() {
+                    n if n == 0 || n != wanted => "—".into(),
+                    n => {
+                        let v = values.iter().sum::<f64>() / n as f64;
+                        if pct {
+                            format!("{:.1} %", 100.0 * v)
+                        } else {
+                            format!("{v:.2}")
+                        }
+                    }
+                }
+            })
+            .collect();
+        md += &format!("| {c} | {m} | {} |\n", cells.join(" | "));
     }
     // One small table per model-specific column, at noise 0 / keep 1: (key, title, column, unit, decimals).
     for (key, title, column, unit, decimals) in [
@@ -608,6 +703,13 @@ fn tables(rows: &[Value]) -> String {
             "surface_chamf_cm",
             "Reconstructed surface (GarmentNets: marching cubes of the decoded winding number, warped to task space): Chamfer distance (cm) to the GT mesh, 10 000 samples each.",
             "surface Chamfer",
+            "",
+            2,
+        ),
+        (
+            "D_nocs_mirror",
+            "D_nocs up to the garments' mirror symmetries (cm): the least D_nocs over the prediction and its left/right, front/back and double mirror images (docs/results.md, \"Symmetric garments\").",
+            "D_nocs mirror",
             "",
             2,
         ),

@@ -3,6 +3,9 @@
 //! All functions take and return metres; [`Summary`] reports centimetres, as the papers' tables do.
 //! - [`d_nocs`]: predicted and GT NOCS mapped to metres with the category's canonical box,
 //!   `p_m = (p − 0.5)·L + c` (`L` the box's longest edge, `c` its centre), then the mean per-point L2 distance.
+//! - [`d_nocs_mirror`]: the same, minimised over the garment's two mirror planes (left/right, front/back): how far
+//!   the prediction is from the GT labelling or from one of its mirror images (not in the papers; docs/results.md,
+//!   "Symmetric garments").
 //! - [`d_chamfer`]: `½ (mean_x min_y ‖x−y‖ + mean_y min_x ‖x−y‖)`, unsquared, in task space, over the mesh query
 //!   points.
 //! - [`d_corr`]: mean over index-aligned query points of `‖pred_j − gt_j‖`.
@@ -63,6 +66,32 @@ pub fn d_nocs(pred: &[[f32; 3]], gt: &[[f32; 3]], aabb: &Aabb) -> Result<f64> {
     Ok(sum / pred.len() as f64)
 }
 
+/// D_nocs (metres) up to the mirror symmetries every garment template has: the least [`d_nocs`] over the
+/// prediction and its reflections through the canonical box's mid-planes `x = c_x` (left/right) and `z = c_z`
+/// (front/back), each reflection applied to the whole frame. A gap between it and [`d_nocs`] measures predictions
+/// that picked a mirror image of the labelling (front and back panels share one outline, so one frame alone cannot
+/// tell them apart).
+pub fn d_nocs_mirror(pred: &[[f32; 3]], gt: &[[f32; 3]], aabb: &Aabb) -> Result<f64> {
+    same_len(pred.len(), gt.len(), "D_nocs")?;
+    let centre: [f64; 3] =
+        std::array::from_fn(|k| (f64::from(aabb[0][k]) + f64::from(aabb[1][k])) / 2.0);
+    let mut sums = [0.0f64; 4];
+    for (p, g) in pred.iter().zip(gt) {
+        let (a, b) = (nocs_to_metric(*p, aabb), nocs_to_metric(*g, aabb));
+        for (m, sum) in sums.iter_mut().enumerate() {
+            let mut q = a;
+            if m & 1 == 1 {
+                q[0] = 2.0 * centre[0] - q[0];
+            }
+            if m & 2 == 2 {
+                q[2] = 2.0 * centre[2] - q[2];
+            }
+            *sum += (0..3).map(|k| (q[k] - b[k]).powi(2)).sum::<f64>().sqrt();
+        }
+    }
+    Ok(sums.iter().copied().fold(f64::INFINITY, f64::min) / pred.len() as f64)
+}
+
 /// D_corr in metres: mean distance between index-aligned predicted and GT query positions.
 pub fn d_corr(pred: &[[f32; 3]], gt: &[[f32; 3]]) -> Result<f64> {
     same_len(pred.len(), gt.len(), "D_corr")?;
@@ -106,6 +135,9 @@ pub struct FrameRecord {
     pub key: String,
     /// [`d_nocs`] of the frame's point NOCS, metres.
     pub d_nocs: f64,
+    /// [`d_nocs_mirror`] of the frame's point NOCS, metres (absent in records written before it existed).
+    #[serde(default = "nan", skip_serializing_if = "is_nan")]
+    pub d_nocs_mirror: f64,
     /// [`d_chamfer`] of the predicted mesh query positions, metres.
     pub d_chamf: f64,
     /// [`d_corr`] of the predicted mesh query positions, metres.
@@ -135,6 +167,7 @@ impl FrameRecord {
         Ok(FrameRecord {
             key: key.into(),
             d_nocs: d_nocs(pred_nocs, gt_nocs, aabb)?,
+            d_nocs_mirror: d_nocs_mirror(pred_nocs, gt_nocs, aabb)?,
             d_chamf: d_chamfer(pred_points, gt_points)?,
             d_corr: d_corr(pred_points, gt_points)?,
             surface_chamf: None,
@@ -153,6 +186,9 @@ pub struct Summary {
     pub nan_frames: usize,
     /// Mean D_nocs over frames, centimetres.
     pub d_nocs_cm: f64,
+    /// Mean [`d_nocs_mirror`] over frames, centimetres (NaN for records without it).
+    #[serde(default = "nan")]
+    pub d_nocs_mirror_cm: f64,
     /// Mean D_chamf over frames, centimetres.
     pub d_chamf_cm: f64,
     /// Mean D_corr over frames, centimetres.
@@ -173,6 +209,7 @@ impl Summary {
     pub fn metric_fields(&self) -> serde_json::Map<String, serde_json::Value> {
         let mut m = serde_json::Map::new();
         m.insert("D_nocs".into(), self.d_nocs_cm.into());
+        m.insert("D_nocs_mirror".into(), self.d_nocs_mirror_cm.into());
         m.insert("D_chamf_cm".into(), self.d_chamf_cm.into());
         m.insert("D_corr_cm".into(), self.d_corr_cm.into());
         if let Some(c) = self.surface_chamf_cm {
@@ -192,6 +229,14 @@ impl Summary {
         }
         m
     }
+}
+
+fn nan() -> f64 {
+    f64::NAN
+}
+
+fn is_nan(v: &f64) -> bool {
+    v.is_nan()
 }
 
 fn nan_mean(v: impl Iterator<Item = f64>) -> f64 {
@@ -229,6 +274,7 @@ impl Report {
                 .filter(|r| r.d_nocs.is_nan() || r.d_chamf.is_nan() || r.d_corr.is_nan())
                 .count(),
             d_nocs_cm: 100.0 * nan_mean(records.iter().map(|r| r.d_nocs)),
+            d_nocs_mirror_cm: 100.0 * nan_mean(records.iter().map(|r| r.d_nocs_mirror)),
             d_chamf_cm: 100.0 * nan_mean(records.iter().map(|r| r.d_chamf)),
             d_corr_cm: 100.0 * nan_mean(records.iter().map(|r| r.d_corr)),
             accuracy,

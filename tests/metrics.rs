@@ -32,6 +32,29 @@ fn d_nocs_hand_computed() {
 }
 
 #[test]
+fn d_nocs_mirror_takes_the_nearest_mirror_image() {
+    let gt = [[0.2, 0.5, 0.5], [0.7, 0.3, 0.9]];
+    // The left/right mirror image of the labelling (x ↦ 1 − x): D_nocs (0.6 + 0.4)·0.7 / 2 = 0.35 m, mirrored 0.
+    let mirror_x = [[0.8, 0.5, 0.5], [0.3, 0.3, 0.9]];
+    assert!((d_nocs(&mirror_x, &gt, &AABB).unwrap() - 0.35).abs() < 1e-6);
+    assert!(d_nocs_mirror(&mirror_x, &gt, &AABB).unwrap() < 1e-6);
+    // Both mirrors at once, plus a 0.1 error along y on one point: 0.07 m / 2.
+    let mirror_xz = [[0.8, 0.6, 0.5], [0.3, 0.3, 0.1]];
+    let d = d_nocs_mirror(&mirror_xz, &gt, &AABB).unwrap();
+    assert!((d - 0.035).abs() < 1e-6, "{d}");
+    // The top/bottom mirror is not a symmetry: y ↦ 1 − y stays an error (0.4·0.7 / 2 on the second point).
+    let mirror_y = [[0.2, 0.5, 0.5], [0.7, 0.7, 0.9]];
+    let d = d_nocs_mirror(&mirror_y, &gt, &AABB).unwrap();
+    assert!((d - 0.14).abs() < 1e-6, "{d}");
+    // Never above D_nocs, and the same off-centre (the mirror planes go through the box centre).
+    let pred = [[0.25, 0.45, 0.6], [0.4, 0.2, 0.7]];
+    assert!(d_nocs_mirror(&pred, &gt, &AABB).unwrap() <= d_nocs(&pred, &gt, &AABB).unwrap());
+    let off = [[1.0, 2.0, 3.0], [2.0, 2.5, 3.2]];
+    assert!(d_nocs_mirror(&mirror_x, &gt, &off).unwrap() < 1e-6);
+    assert!(d_nocs_mirror(&pred[..1], &gt, &AABB).is_err());
+}
+
+#[test]
 fn d_corr_hand_computed() {
     let gt = [[0.0, 0.0, 0.0], [1.0, 1.0, 1.0], [0.0, 0.0, 0.0]];
     let pred = [[0.03, 0.04, 0.0], [1.0, 1.0, 1.0], [0.0, 0.0, 0.12]];
@@ -91,6 +114,7 @@ fn report_summarises_like_pandas() {
     let rec = |key: &str, n: f64, c: f64, r: f64| FrameRecord {
         key: key.into(),
         d_nocs: n,
+        d_nocs_mirror: n / 2.0,
         d_chamf: c,
         d_corr: r,
         surface_chamf: None,
@@ -107,6 +131,7 @@ fn report_summarises_like_pandas() {
     assert_eq!(s.nan_frames, 1);
     // Means skip NaN: (0.01 + 0.03) / 2 m = 2 cm.
     assert!((s.d_nocs_cm - 2.0).abs() < 1e-9);
+    assert!((s.d_nocs_mirror_cm - 1.0).abs() < 1e-9);
     assert!((s.d_chamf_cm - 3.0).abs() < 1e-9);
     assert!((s.d_corr_cm - 7.5).abs() < 1e-9);
     // Accuracies keep the NaN frame in the denominator.
@@ -156,6 +181,7 @@ fn frame_record_combines() {
     let gt_pts = [[0.0, 0.0, 0.02], [0.1, 0.0, 0.0]];
     let r = FrameRecord::compute("k", &nocs, &nocs, &pts, &gt_pts, &AABB).unwrap();
     assert_eq!(r.d_nocs, 0.0);
+    assert_eq!(r.d_nocs_mirror, 0.0);
     assert!((r.d_corr - 0.01).abs() < 1e-7);
     assert!((r.d_chamf - 0.01).abs() < 1e-7);
 }

@@ -63,6 +63,7 @@ fn record(key: &str, d: f64) -> FrameRecord {
     FrameRecord {
         key: key.into(),
         d_nocs: d,
+        d_nocs_mirror: d,
         d_chamf: d / 4.0,
         d_corr: 2.0 * d,
         surface_chamf: Some(0.012),

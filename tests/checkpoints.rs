@@ -9,20 +9,25 @@ use gaptdar::metrics::{Report, Summary};
 use gaptdar::models::load_tracker;
 use gaptdar::track::{track_video, TrackOptions};
 
-/// Tracks the test video with `name` (a bundled checkpoint or `nn-propagation`) at the checkpoint's sizes.
+/// Tracks the Shirt test video with `name` (a bundled checkpoint or `nn-propagation`) at the checkpoint's sizes.
 fn track(name: &str) -> Summary {
-    track_run(name, false).0
+    track_run(name, Category::Shirt, false).0
 }
 
-/// The same, optionally with surface extraction; also returns the last frame's prediction.
-fn track_run(name: &str, surfaces: bool) -> (Summary, gaptdar::contracts::Prediction) {
+/// The same on `category`'s test video (folding, 16 frames, seed 1000), optionally with surface extraction; also
+/// returns the last frame's prediction.
+fn track_run(
+    name: &str,
+    category: Category,
+    surfaces: bool,
+) -> (Summary, gaptdar::contracts::Prediction) {
     let dir = tempfile::tempdir().unwrap();
-    let mut g = gaptdar::synth::GenConfig::new(Category::Shirt, Task::Folding);
+    let mut g = gaptdar::synth::GenConfig::new(category, Task::Folding);
     g.frames = 16;
     g.seed = 1000;
     let video = gaptdar::synth::generate_video(&g, 0, None).unwrap();
-    let root = dir.path().join("Tshirt");
-    gaptdar::synth::output::write_root(&root, Category::Shirt, &[video]).unwrap();
+    let root = dir.path().join(category.dataset_name());
+    gaptdar::synth::output::write_root(&root, category, &[video]).unwrap();
     let ds = Dataset::open(&root).unwrap();
     let mut tracker = load_tracker(name, &Device::Cpu).unwrap();
     tracker.set_surface_extraction(surfaces);
@@ -38,7 +43,7 @@ fn track_run(name: &str, surfaces: bool) -> (Summary, gaptdar::contracts::Predic
     let run = track_video(&ds, &ds.videos()[0], tracker.as_mut(), &opts).unwrap();
     let last = run.frames.last().unwrap().prediction.clone();
     let s = Report::new(run.records).summary;
-    eprintln!("{name}: {s:?}");
+    eprintln!("{name} on {category}: {s:?}");
     (s, last)
 }
 
@@ -115,7 +120,7 @@ fn gaptdar_shirt_meets_its_thresholds() {
 #[test]
 fn garmentnets_shirt_meets_its_thresholds_and_draws_its_surface() {
     // Measured: D_nocs 28.39 cm, D_corr 11.70 cm, D_chamf 3.51 cm, surface Chamfer 3.09 cm over 11 frames.
-    let (s, last) = track_run("garmentnets-shirt", true);
+    let (s, last) = track_run("garmentnets-shirt", Category::Shirt, true);
     check_summary("garmentnets-shirt", &s, 35.48, 14.62, 4.39);
     let c = s.surface_chamf_cm.expect("surface extraction was on");
     assert!(c < 3.86, "surface Chamfer {c} cm ≥ 3.86");
@@ -142,4 +147,161 @@ fn gaptdar_and_garmentnets_shirt_are_their_tiny_presets() {
         .config()
         .unwrap();
     assert_eq!(gn, gaptdar::models::garmentnets::Config::tiny());
+}
+
+/// Prints every category checkpoint's numbers and nn-propagation's on its category's test video (the values the
+/// thresholds below were set from): `cargo test --release --test checkpoints -- --ignored --nocapture measure`.
+#[test]
+#[ignore]
+fn measure_category_checkpoints() {
+    for c in [Category::Pants, Category::Top, Category::Skirt] {
+        for m in ["garmenttracking", "gaptdar", "garmentnets"] {
+            let name = format!("{m}-{}", c.slug());
+            if gaptdar::hub::resolve(&name).is_ok() {
+                track_run(&name, c, m == "garmentnets");
+            }
+        }
+        track_run("nn-propagation", c, false);
+    }
+}
+
+/// A category checkpoint on its category's test video: D_nocs, D_corr, D_chamf under the thresholds, and the plane
+/// angle (GaPT-DAR) or the surface's Chamfer distance (GarmentNets, which must also draw a surface) under theirs.
+fn check_category(name: &str, category: Category, max: [f64; 3], extra_max: Option<f64>) {
+    let garmentnets = name.starts_with("garmentnets");
+    let (s, last) = track_run(name, category, garmentnets);
+    check_summary(name, &s, max[0], max[1], max[2]);
+    if garmentnets {
+        let c = s.surface_chamf_cm.expect("surface extraction was on");
+        let bound = extra_max.expect("a surface threshold");
+        assert!(c < bound, "{name}: surface Chamfer {c} cm ≥ {bound}");
+        let surface = last.surface.expect("a surface per frame");
+        assert!(
+            surface.faces.len() > 100,
+            "{name}: {} faces",
+            surface.faces.len()
+        );
+    } else if let Some(bound) = extra_max {
+        let angle = s.plane_angle_deg.expect("gaptdar reports its plane angle");
+        assert!(angle < bound, "{name}: planes {angle}° off GT ≥ {bound}°");
+    }
+}
+
+// The category checkpoints (session 12, 2026-12-17; docs/models.md "Bundled checkpoints"). Measured with
+// `measure_category_checkpoints`; thresholds +25 %, and for the trackers' D_corr and D_chamf at most
+// nn-propagation's value on the same video (they must stay ahead of it). nn-propagation, D_nocs / D_corr / D_chamf:
+// pants 17.71 / 6.29 / 1.480, top 15.87 / 6.45 / 1.440, skirt 18.80 / 8.44 / 1.645.
+
+#[test]
+fn garmenttracking_pants_meets_its_thresholds() {
+    // Measured 16.23 / 5.85 / 1.351 cm over 11 frames.
+    check_category(
+        "garmenttracking-pants",
+        Category::Pants,
+        [20.29, 6.29, 1.480],
+        None,
+    );
+}
+
+#[test]
+fn gaptdar_pants_meets_its_thresholds() {
+    // Measured 17.50 / 4.81 / 1.163 cm, planes 8.9° off GT.
+    check_category(
+        "gaptdar-pants",
+        Category::Pants,
+        [21.88, 6.02, 1.454],
+        Some(11.1),
+    );
+}
+
+#[test]
+fn garmentnets_pants_meets_its_thresholds() {
+    // Measured 23.65 / 11.78 / 3.602 cm, surface Chamfer 3.41 cm.
+    check_category(
+        "garmentnets-pants",
+        Category::Pants,
+        [29.56, 14.73, 4.50],
+        Some(4.26),
+    );
+}
+
+#[test]
+fn garmenttracking_top_meets_its_thresholds() {
+    // Measured 14.75 / 5.90 / 1.206 cm over 12 frames.
+    check_category(
+        "garmenttracking-top",
+        Category::Top,
+        [18.44, 6.45, 1.440],
+        None,
+    );
+}
+
+#[test]
+fn gaptdar_top_meets_its_thresholds() {
+    // Measured 15.14 / 4.65 / 1.120 cm, planes 8.1° off GT.
+    check_category(
+        "gaptdar-top",
+        Category::Top,
+        [18.93, 5.81, 1.400],
+        Some(10.1),
+    );
+}
+
+#[test]
+fn garmentnets_top_meets_its_thresholds() {
+    // Measured 28.39 / 12.14 / 3.020 cm, surface Chamfer 2.70 cm.
+    check_category(
+        "garmentnets-top",
+        Category::Top,
+        [35.49, 15.17, 3.78],
+        Some(3.38),
+    );
+}
+
+#[test]
+fn garmenttracking_skirt_meets_its_thresholds() {
+    // Measured 19.28 / 7.71 / 1.545 cm over 12 frames.
+    check_category(
+        "garmenttracking-skirt",
+        Category::Skirt,
+        [24.10, 8.44, 1.645],
+        None,
+    );
+}
+
+#[test]
+fn gaptdar_skirt_meets_its_thresholds() {
+    // Measured 18.77 / 6.26 / 1.316 cm, planes 7.0° off GT.
+    check_category(
+        "gaptdar-skirt",
+        Category::Skirt,
+        [23.46, 7.82, 1.645],
+        Some(8.7),
+    );
+}
+
+#[test]
+fn garmentnets_skirt_meets_its_thresholds() {
+    // Measured 30.70 / 16.27 / 6.212 cm, surface Chamfer 6.22 cm.
+    check_category(
+        "garmentnets-skirt",
+        Category::Skirt,
+        [38.38, 20.34, 7.76],
+        Some(7.77),
+    );
+}
+
+#[test]
+fn category_checkpoints_are_their_tiny_presets() {
+    // All nine were trained with `Config::tiny()` (split layout: config.json + training.json).
+    for c in ["pants", "top", "skirt"] {
+        let r = |m: &str| gaptdar::hub::resolve(&format!("{m}-{c}")).unwrap();
+        let gt: gaptdar::models::garmenttracking::Config = r("garmenttracking").config().unwrap();
+        assert_eq!(gt, gaptdar::models::garmenttracking::Config::tiny(), "{c}");
+        let gd: gaptdar::models::gaptdar::Config = r("gaptdar").config().unwrap();
+        assert_eq!(gd, gaptdar::models::gaptdar::Config::tiny(), "{c}");
+        let gn: gaptdar::models::garmentnets::Config = r("garmentnets").config().unwrap();
+        assert_eq!(gn, gaptdar::models::garmentnets::Config::tiny(), "{c}");
+        assert!(r("gaptdar").training_path().exists(), "{c}: training.json");
+    }
 }

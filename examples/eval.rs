@@ -481,11 +481,7 @@ fn text<'a>(r: &'a Value, k: &str) -> &'a str {
 
 /// A row's model, with its ablation arm where it has one.
 fn label(r: &Value) -> String {
-    let m = text(r, "model").to_string();
-    match (r["projection"].as_str(), r["deformation"].as_str()) {
-        (Some(p), Some(d)) => format!("{m} ({p}, {d})"),
-        _ => m,
-    }
+    with_arm(r, text(r, "model"))
 }
 
 /// [`label`] without the row's category suffix (`gaptdar-pants` on pants → `gaptdar`): one name per model across
@@ -493,10 +489,14 @@ fn label(r: &Value) -> String {
 fn family_label(r: &Value) -> String {
     let m = text(r, "model");
     let suffix = format!("-{}", text(r, "category"));
-    let m = m.strip_suffix(suffix.as_str()).unwrap_or(m).to_string();
+    with_arm(r, m.strip_suffix(suffix.as_str()).unwrap_or(m))
+}
+
+/// `model` with the row's ablation arm, where it has one: `gaptdar-shirt (voting, tps2d)`.
+fn with_arm(r: &Value, model: &str) -> String {
     match (r["projection"].as_str(), r["deformation"].as_str()) {
-        (Some(p), Some(d)) => format!("{m} ({p}, {d})"),
-        _ => m,
+        (Some(p), Some(d)) => format!("{model} ({p}, {d})"),
+        _ => model.to_string(),
     }
 }
 
@@ -634,12 +634,7 @@ fn tables(rows: &[Value]) -> String {
         .collect();
     let mut seen = BTreeSet::new();
     keys.retain(|k| seen.insert(k.clone()));
-    let categories: Vec<&String> = keys
-        .iter()
-        .map(|(c, _)| c)
-        .collect::<BTreeSet<_>>()
-        .into_iter()
-        .collect();
+    let n_categories = keys.iter().map(|(c, _)| c).collect::<BTreeSet<_>>().len();
     // The paper's mean row: per model, the mean of each cell over the categories (only where every one has it).
     let mut families: Vec<String> = Vec::new();
     for r in rows.iter().filter(base) {
@@ -648,8 +643,8 @@ fn tables(rows: &[Value]) -> String {
             families.push(f);
         }
     }
-    let mut lines: Vec<(String, String)> = keys.clone();
-    if categories.len() > 1 {
+    let mut lines = keys;
+    if n_categories > 1 {
         lines.extend(families.into_iter().map(|m| ("mean".to_string(), m)));
     }
     const CELLS: [(&str, &str, bool); 10] = [
@@ -681,7 +676,7 @@ fn tables(rows: &[Value]) -> String {
                     })
                     .map(|r| num(r, k))
                     .collect();
-                let wanted = if c == "mean" { categories.len() } else { 1 };
+                let wanted = if c == "mean" { n_categories } else { 1 };
                 match values.len() {
                     n if n == 0 || n != wanted => "—".into(),
                     n => {

@@ -72,6 +72,13 @@ pub fn d_nocs(pred: &[[f32; 3]], gt: &[[f32; 3]], aabb: &Aabb) -> Result<f64> {
 /// that picked a mirror image of the labelling (front and back panels share one outline, so one frame alone cannot
 /// tell them apart).
 pub fn d_nocs_mirror(pred: &[[f32; 3]], gt: &[[f32; 3]], aabb: &Aabb) -> Result<f64> {
+    let sums = mirrored_nocs_sums(pred, gt, aabb)?;
+    Ok(sums.iter().copied().fold(f64::INFINITY, f64::min) / pred.len() as f64)
+}
+
+/// Σ per-point metric NOCS distance of the prediction (index 0: as predicted, the sum [`d_nocs`] takes; 1: mirrored
+/// in x; 2: in z; 3: both) to the GT, in one pass.
+fn mirrored_nocs_sums(pred: &[[f32; 3]], gt: &[[f32; 3]], aabb: &Aabb) -> Result<[f64; 4]> {
     same_len(pred.len(), gt.len(), "D_nocs")?;
     let centre: [f64; 3] =
         std::array::from_fn(|k| (f64::from(aabb[0][k]) + f64::from(aabb[1][k])) / 2.0);
@@ -89,7 +96,7 @@ pub fn d_nocs_mirror(pred: &[[f32; 3]], gt: &[[f32; 3]], aabb: &Aabb) -> Result<
             *sum += (0..3).map(|k| (q[k] - b[k]).powi(2)).sum::<f64>().sqrt();
         }
     }
-    Ok(sums.iter().copied().fold(f64::INFINITY, f64::min) / pred.len() as f64)
+    Ok(sums)
 }
 
 /// D_corr in metres: mean distance between index-aligned predicted and GT query positions.
@@ -164,10 +171,13 @@ impl FrameRecord {
         gt_points: &[[f32; 3]],
         aabb: &Aabb,
     ) -> Result<FrameRecord> {
+        // One pass for both NOCS errors: the unmirrored sum is D_nocs's, in the same order.
+        let sums = mirrored_nocs_sums(pred_nocs, gt_nocs, aabb)?;
+        let n = pred_nocs.len() as f64;
         Ok(FrameRecord {
             key: key.into(),
-            d_nocs: d_nocs(pred_nocs, gt_nocs, aabb)?,
-            d_nocs_mirror: d_nocs_mirror(pred_nocs, gt_nocs, aabb)?,
+            d_nocs: sums[0] / n,
+            d_nocs_mirror: sums.iter().copied().fold(f64::INFINITY, f64::min) / n,
             d_chamf: d_chamfer(pred_points, gt_points)?,
             d_corr: d_corr(pred_points, gt_points)?,
             surface_chamf: None,

@@ -108,25 +108,25 @@ fn gaptdar_shirt_meets_its_thresholds() {
     // Measured: D_nocs 22.81 cm, D_corr 5.97 cm, D_chamf 1.24 cm over 11 frames, voted planes 7.3° from the GT
     // planes on average (session 10, run G6 with the coverage fit; run G2: 22.15 / 8.49 / 2.18, 9.2°; the
     // checkpoint before session 8: 31.65 / 19.57 / 5.09). +25 %.
-    let s = track("gaptdar-shirt");
-    check_summary("gaptdar-shirt", &s, 28.51, 7.47, 1.55);
-    let angle = s.plane_angle_deg.expect("gaptdar reports its plane angle");
-    assert!(
-        angle < 9.1,
-        "voted planes {angle}° from the GT planes ≥ 9.1°"
+    check_category(
+        "gaptdar-shirt",
+        Category::Shirt,
+        [28.51, 7.47, 1.55],
+        Some(9.1),
     );
 }
 
 #[test]
 fn garmentnets_shirt_meets_its_thresholds_and_draws_its_surface() {
     // Measured: D_nocs 28.39 cm, D_corr 11.70 cm, D_chamf 3.51 cm, surface Chamfer 3.09 cm over 11 frames.
-    let (s, last) = track_run("garmentnets-shirt", Category::Shirt, true);
-    check_summary("garmentnets-shirt", &s, 35.48, 14.62, 4.39);
-    let c = s.surface_chamf_cm.expect("surface extraction was on");
-    assert!(c < 3.86, "surface Chamfer {c} cm ≥ 3.86");
-    // The last frame's marching-cubes surface exists and draws (the `track` example's fourth panel).
+    let last = check_category(
+        "garmentnets-shirt",
+        Category::Shirt,
+        [35.48, 14.62, 4.39],
+        Some(3.86),
+    );
+    // The last frame's marching-cubes surface draws (the `track` example's fourth panel).
     let surface = last.surface.expect("a surface per frame");
-    assert!(surface.faces.len() > 100, "{} faces", surface.faces.len());
     let cam = gaptdar::viz::overview_camera(&surface.verts).unwrap();
     let img = gaptdar::viz::surface_panel(&surface, &cam);
     let drawn = img.pixels().filter(|p| p.0 != [255, 255, 255]).count();
@@ -165,9 +165,15 @@ fn measure_category_checkpoints() {
     }
 }
 
-/// A category checkpoint on its category's test video: D_nocs, D_corr, D_chamf under the thresholds, and the plane
-/// angle (GaPT-DAR) or the surface's Chamfer distance (GarmentNets, which must also draw a surface) under theirs.
-fn check_category(name: &str, category: Category, max: [f64; 3], extra_max: Option<f64>) {
+/// A checkpoint on its category's test video: D_nocs, D_corr, D_chamf under the thresholds, and the plane angle
+/// (GaPT-DAR) or the surface's Chamfer distance (GarmentNets, whose last frame must have a surface of over 100
+/// faces) under theirs. Returns the last frame's prediction.
+fn check_category(
+    name: &str,
+    category: Category,
+    max: [f64; 3],
+    extra_max: Option<f64>,
+) -> gaptdar::contracts::Prediction {
     let garmentnets = name.starts_with("garmentnets");
     let (s, last) = track_run(name, category, garmentnets);
     check_summary(name, &s, max[0], max[1], max[2]);
@@ -175,7 +181,7 @@ fn check_category(name: &str, category: Category, max: [f64; 3], extra_max: Opti
         let c = s.surface_chamf_cm.expect("surface extraction was on");
         let bound = extra_max.expect("a surface threshold");
         assert!(c < bound, "{name}: surface Chamfer {c} cm ≥ {bound}");
-        let surface = last.surface.expect("a surface per frame");
+        let surface = last.surface.as_ref().expect("a surface per frame");
         assert!(
             surface.faces.len() > 100,
             "{name}: {} faces",
@@ -185,6 +191,7 @@ fn check_category(name: &str, category: Category, max: [f64; 3], extra_max: Opti
         let angle = s.plane_angle_deg.expect("gaptdar reports its plane angle");
         assert!(angle < bound, "{name}: planes {angle}° off GT ≥ {bound}°");
     }
+    last
 }
 
 // The category checkpoints (session 12, 2026-12-17; docs/models.md "Bundled checkpoints"). Measured with

@@ -105,14 +105,15 @@ fn garmenttracking_shirt_is_the_tiny_preset() {
 
 #[test]
 fn gaptdar_shirt_meets_its_thresholds() {
-    // Measured: D_nocs 22.81 cm, D_corr 5.97 cm, D_chamf 1.24 cm over 11 frames, voted planes 7.3° from the GT
-    // planes on average (session 10, run G6 with the coverage fit; run G2: 22.15 / 8.49 / 2.18, 9.2°; the
-    // checkpoint before session 8: 31.65 / 19.57 / 5.09). +25 %.
+    // Measured: D_nocs 22.99 cm, D_corr 6.24 cm, D_chamf 1.21 cm over 11 frames, voted planes 6.3° from the GT
+    // planes on average (session 13, run G11 with the bounded vote residual; run G6: 22.81 / 5.97 / 1.24, 7.3°; run
+    // G2: 22.15 / 8.49 / 2.18, 9.2°; the checkpoint before session 8: 31.65 / 19.57 / 5.09). +25 %, which keeps
+    // D_corr and D_chamf below nearest-neighbour propagation's 8.33 / 1.59.
     check_category(
         "gaptdar-shirt",
         Category::Shirt,
-        [28.51, 7.47, 1.55],
-        Some(9.1),
+        [28.74, 7.80, 1.51],
+        Some(7.9),
     );
 }
 
@@ -298,15 +299,28 @@ fn garmentnets_skirt_meets_its_thresholds() {
     );
 }
 
+/// GaPT-DAR's `tiny()` as it was before session 13's voting switches (docs/gaptdar.md, "Session 13"): the preset
+/// the pants, top and skirt checkpoints were trained with.
+fn gaptdar_tiny_before_session_13() -> gaptdar::models::gaptdar::Config {
+    let mut cfg = gaptdar::models::gaptdar::Config::tiny();
+    cfg.vote_zero_init = false;
+    cfg.votes_local_frame = false;
+    cfg.vote_prior_unsigned = false;
+    cfg.vote_residual_bound = 0.0;
+    cfg
+}
+
 #[test]
 fn category_checkpoints_are_their_tiny_presets() {
-    // All nine were trained with `Config::tiny()` (split layout: config.json + training.json).
+    // All nine were trained with `Config::tiny()` (split layout: config.json + training.json); the three GaPT-DAR
+    // ones (session 12) before session 13's voting switches, which their config.json files load as off.
     for c in ["pants", "top", "skirt"] {
         let r = |m: &str| gaptdar::hub::resolve(&format!("{m}-{c}")).unwrap();
         let gt: gaptdar::models::garmenttracking::Config = r("garmenttracking").config().unwrap();
         assert_eq!(gt, gaptdar::models::garmenttracking::Config::tiny(), "{c}");
         let gd: gaptdar::models::gaptdar::Config = r("gaptdar").config().unwrap();
-        assert_eq!(gd, gaptdar::models::gaptdar::Config::tiny(), "{c}");
+        assert_eq!(gd, gaptdar_tiny_before_session_13(), "{c}");
+        assert_ne!(gd, gaptdar::models::gaptdar::Config::tiny(), "{c}");
         let gn: gaptdar::models::garmentnets::Config = r("garmentnets").config().unwrap();
         assert_eq!(gn, gaptdar::models::garmentnets::Config::tiny(), "{c}");
         assert!(r("gaptdar").training_path().exists(), "{c}: training.json");

@@ -214,6 +214,25 @@ pub struct Config {
     /// sees it.
     #[serde(default)]
     pub vote_zero_init: bool,
+    /// Not in the paper: the voting heads see the points in the fusion stage's local frame (canonical yaw) and
+    /// vote normals and offsets there, turned back to task space, so that they need not learn equivariance to the
+    /// garment's yaw from the raw coordinates next to yaw-invariant fused features; off (absent): task space, how
+    /// checkpoints before this field were built (docs/gaptdar.md, "Votes in the local frame"). Without the fusion
+    /// stage's canonical yaw the local frame is the world's, and the switch changes nothing.
+    #[serde(default)]
+    pub votes_local_frame: bool,
+    /// Not in the paper: with [`Config::vote_svd_prior`], the SVD normal enters each point's vote with the sign
+    /// that agrees with the point's residual, so that the vote depends on the SVD plane, not on the sign its
+    /// normal happened to get (up-oriented, which flips for a hanging garment); off (absent): the up-oriented
+    /// normal, how checkpoints before this field were built (docs/gaptdar.md, "Unsigned prior").
+    #[serde(default)]
+    pub vote_prior_unsigned: bool,
+    /// Not in the paper: with [`Config::vote_svd_prior`], each component of a point's normal residual is bounded
+    /// to ±β (`β·tanh(x/β)`), so a vote leans at most `atan(β√3)` from the SVD normal (≈ 10° at 0.1); 0 (absent):
+    /// unbounded, how checkpoints before this field were built. Unbounded residuals drift away from the prior under
+    /// the flattening frames' noisy GT planes (docs/gaptdar.md, "Bounded residual").
+    #[serde(default)]
+    pub vote_residual_bound: f32,
     /// Not in the paper: the depth map is a residual on the splatted observed depth, so where the garment is seen
     /// its surface starts exactly there; off: the regressor's map alone (docs/gaptdar.md, "Depth on the observed
     /// depth").
@@ -260,6 +279,10 @@ impl ModelConfig for Config {
     }
 }
 
+/// Both presets' bound on the normal residual of a vote (docs/gaptdar.md, "Bounded residual": 0.05, 0.1, 0.2 and
+/// unbounded measured on the val split).
+const VOTE_RESIDUAL_BOUND: f32 = 0.1;
+
 /// Both presets' coverage-fit iterations (docs/gaptdar.md, "Coverage fit": 3, 5, 6 and 10 measured on the val
 /// split; D_chamf gains flatten after 5 while flattening D_corr slowly rises).
 const COVERAGE_ITERS: u32 = 5;
@@ -277,7 +300,10 @@ impl Config {
             tps_fit_ridge: 0.1,
             correlate_aligned: true,
             vote_svd_prior: true,
-            vote_zero_init: false,
+            vote_zero_init: true,
+            votes_local_frame: true,
+            vote_prior_unsigned: true,
+            vote_residual_bound: VOTE_RESIDUAL_BOUND,
             depth_residual: true,
             query_residual: false,
             regressor_hidden: [512, 256],
@@ -304,7 +330,10 @@ impl Config {
             tps_fit_ridge: 0.1,
             correlate_aligned: true,
             vote_svd_prior: true,
-            vote_zero_init: false,
+            vote_zero_init: true,
+            votes_local_frame: true,
+            vote_prior_unsigned: true,
+            vote_residual_bound: VOTE_RESIDUAL_BOUND,
             depth_residual: true,
             query_residual: false,
             regressor_hidden: [128, 64],
@@ -337,6 +366,12 @@ impl Config {
             return bad(format!(
                 "tps_fit_ridge {} must be finite and ≥ 0",
                 self.tps_fit_ridge
+            ));
+        }
+        if !(self.vote_residual_bound >= 0.0 && self.vote_residual_bound.is_finite()) {
+            return bad(format!(
+                "vote_residual_bound {} must be finite and ≥ 0",
+                self.vote_residual_bound
             ));
         }
         if t.heat_sigma.is_nan()

@@ -9,6 +9,7 @@ use super::voting::{vote_plane, VoteHeads};
 use super::{Deformation, Deformed, GaptDar, Projection};
 use crate::contracts::PlaneView;
 use crate::geom::knn::NearestNeighbors;
+use crate::geom::local_frame::LocalFrame;
 use crate::geom::plane::Plane;
 use crate::geom::prealign::PreAlignment;
 use crate::nn::bins::{rows, to_rows, to_rows2};
@@ -25,29 +26,104 @@ const AFFINE_RIDGE: f64 = 0.01;
 /// Shirt (docs/gaptdar.md, "Coverage fit"; 1, 2 and 3 cm measured on the val split).
 const COVERAGE_OUTSIDE_M: f32 = 0.02;
 
+/// `β·tanh(x/β)` element-wise: `x` near 0, never beyond ±β; `β = 0`: `x` itself (docs/gaptdar.md, "Bounded
+/// residual").
+pub(super) fn bounded(x: &Tensor, beta: f32) -> Result<Tensor> {
+    if beta <= 0.0 {
+        return Ok(x.clone());
+    }
+    let beta = f64::from(beta);
+    Ok(((x / beta)?.tanh()? * beta)?)
+}
+
+/// Per-point normal votes (B, K, 3) = residuals + the stream's prior normal `prior` (B, K, 3). `unsigned`: the
+/// prior enters with the sign of its dot product with each residual (+ at 0; a constant for the gradient), so that a
+/// vote depends on the prior's plane, not on the sign the prior happened to get (docs/gaptdar.md, "Unsigned prior").
+pub(super) fn add_prior(residual: &Tensor, prior: &Tensor, unsigned: bool) -> Result<Tensor> {
+    if !unsigned {
+        return Ok((residual + prior)?);
+    }
+    // σ = +1 where r·s ≥ 0, −1 elsewhere: (B, K, 1)
+    let dot = (residual.detach() * prior)?.sum_keepdim(2)?;
+    let sign = ((dot.ge(0.0)?.to_dtype(prior.dtype())? * 2.0)? - 1.0)?;
+    Ok((residual + prior.broadcast_mul(&sign)?)?)
+}
+
 impl GaptDar {
     // -- §4.2 voting-based projection ---------------------------------------------------------------------------
 
-    /// Raw votes (B, N, 7) of the observed stream and (B, M, 7) of the mesh stream.
+    /// Raw votes (B, N, 7) of the observed stream and (B, M, 7) of the mesh stream, in task space. `frames` are the
+    /// pairs' local frames (the fusion stage's, [`crate::models::fusion::FusionStage::localise`]).
     pub(super) fn votes(
         &self,
         features: &Tensor,
         pos2: &Tensor,
         aligned: &Tensor,
         queries: &Tensor,
+        frames: &[LocalFrame],
         train: bool,
     ) -> Result<(Tensor, Tensor)> {
         let _span = tracing::info_span!("gaptdar.votes").entered();
-        let (n, m) = (pos2.dim(1)?, aligned.dim(1)?);
+        let (b, n, _) = pos2.dims3()?;
+        let m = aligned.dim(1)?;
+        // docs/gaptdar.md, "Votes in the local frame": the heads see and vote in the canonical-yaw frame
+        let turns = if self.cfg.votes_local_frame {
+            let rot = |sign: f32| -> Result<Tensor> {
+                let r: Vec<f32> = frames
+                    .iter()
+                    .flat_map(|f| {
+                        LocalFrame::rotation_rows(sign * f.yaw)
+                            .into_iter()
+                            .flatten()
+                    })
+                    .collect();
+                Ok(Tensor::from_vec(r, (b, 3, 3), &self.device)?)
+            };
+            Some((rot(1.0)?, rot(-1.0)?))
+        } else {
+            None
+        };
+        // (B, K, 3) · (B, 3, 3): row vectors turned about +Y
+        let turn = |v: Tensor, r: Option<&Tensor>| -> Result<Tensor> {
+            Ok(match r {
+                Some(r) => v.contiguous()?.matmul(r)?,
+                None => v,
+            })
+        };
+        let to_local = turns.as_ref().map(|t| &t.0);
+        let to_world = turns.as_ref().map(|t| &t.1);
         let centred = |p: &Tensor, k: usize| -> Result<Tensor> {
-            Ok((p - ops::expand_points(&ops::mean_points(p)?, k)?)?)
+            turn(
+                (p - ops::expand_points(&ops::mean_points(p)?, k)?)?,
+                to_local,
+            )
         };
         // Detached: the voting losses train the heads, not the fused features (docs/gaptdar.md, "Voting").
         let obs_in = Tensor::cat(&[&features.detach(), &centred(pos2, n)?], 2)?;
         let mesh_in = Tensor::cat(&[&centred(aligned, m)?, queries], 2)?;
+        // The normal residual bounded where it was voted (a per-component bound is not rotation-invariant), then
+        // normal (0–2) and offset (3–5) channels back to task space; the heat logit (6) has no direction.
+        let beta = if self.cfg.vote_svd_prior {
+            self.cfg.vote_residual_bound
+        } else {
+            0.0
+        };
+        let in_world = |raw: Tensor| -> Result<Tensor> {
+            if to_world.is_none() && beta == 0.0 {
+                return Ok(raw);
+            }
+            Ok(Tensor::cat(
+                &[
+                    &turn(bounded(&raw.narrow(2, 0, 3)?, beta)?, to_world)?,
+                    &turn(raw.narrow(2, 3, 3)?, to_world)?,
+                    &raw.narrow(2, 6, 1)?,
+                ],
+                2,
+            )?)
+        };
         let (obs, mesh) = (
-            self.vote_observed.forward(&obs_in, train)?,
-            self.vote_mesh.forward(&mesh_in, train)?,
+            in_world(self.vote_observed.forward(&obs_in, train)?)?,
+            in_world(self.vote_mesh.forward(&mesh_in, train)?)?,
         );
         if !self.cfg.vote_svd_prior {
             return Ok((obs, mesh));
@@ -62,10 +138,8 @@ impl GaptDar {
                 .concat();
             let prior =
                 Tensor::from_vec(normals, (b, 1, 3), &self.device)?.broadcast_as((b, k, 3))?;
-            Ok(Tensor::cat(
-                &[&(raw.narrow(2, 0, 3)? + prior)?, &raw.narrow(2, 3, 4)?],
-                2,
-            )?)
+            let normal = add_prior(&raw.narrow(2, 0, 3)?, &prior, self.cfg.vote_prior_unsigned)?;
+            Ok(Tensor::cat(&[&normal, &raw.narrow(2, 3, 4)?], 2)?)
         };
         Ok((with_prior(obs, pos2)?, with_prior(mesh, aligned)?))
     }

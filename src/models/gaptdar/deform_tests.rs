@@ -1,11 +1,17 @@
 //! The residual switches against the plain computation on the same weights, and the coverage fit.
 use super::*;
+use crate::geom::local_frame::{fit_clouds, LocalFrame};
+use crate::geom::rotate_y;
 use crate::models::gaptdar::Config;
 use candle_nn::{VarBuilder, VarMap};
 
 fn model(svd_prior: bool, residual: bool, vm: &VarMap) -> GaptDar {
     let mut cfg = Config::tiny();
     cfg.vote_svd_prior = svd_prior;
+    // the plain sum and random residuals (the unsigned prior and the zero start have tests of their own)
+    cfg.vote_prior_unsigned = false;
+    cfg.vote_zero_init = false;
+    cfg.vote_residual_bound = 0.0;
     cfg.depth_residual = residual;
     GaptDar::new(&cfg, VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu)).unwrap()
 }
@@ -34,6 +40,25 @@ fn cloud(n: usize, tilt: f32, seed: f32) -> Vec<[f32; 3]> {
         .collect()
 }
 
+/// The votes of one pair in world coordinates (its local frame the world's).
+fn world_votes(
+    net: &GaptDar,
+    features: &Tensor,
+    pos2: &Tensor,
+    aligned: &Tensor,
+    queries: &Tensor,
+) -> (Tensor, Tensor) {
+    net.votes(
+        features,
+        pos2,
+        aligned,
+        queries,
+        &[LocalFrame::WORLD],
+        false,
+    )
+    .unwrap()
+}
+
 #[test]
 fn svd_prior_adds_each_streams_svd_normal_to_the_normal_votes_only() {
     let vm = VarMap::new();
@@ -46,12 +71,8 @@ fn svd_prior_adds_each_streams_svd_normal_to_the_normal_votes_only() {
     let pos2 = rows(&pts, 1, &dev).unwrap();
     let aligned = rows(&mesh, 1, &dev).unwrap();
     let queries = Tensor::rand(0f32, 1.0, (1, m, 3), &dev).unwrap();
-    let a = plain
-        .votes(&features, &pos2, &aligned, &queries, false)
-        .unwrap();
-    let b = prior
-        .votes(&features, &pos2, &aligned, &queries, false)
-        .unwrap();
+    let a = world_votes(&plain, &features, &pos2, &aligned, &queries);
+    let b = world_votes(&prior, &features, &pos2, &aligned, &queries);
     for ((va, vb), p) in [(&a.0, &b.0, &pts), (&a.1, &b.1, &mesh)].map(|(x, y, p)| ((x, y), p)) {
         let u = Plane::svd(p).unwrap().normal();
         let d: Vec<Vec<Vec<f32>>> = (vb - va).unwrap().to_vec3().unwrap();
@@ -78,9 +99,7 @@ fn zero_initialised_votes_give_each_streams_svd_plane() {
     let pos2 = rows(&pts, 1, &dev).unwrap();
     let aligned = rows(&mesh, 1, &dev).unwrap();
     let queries = Tensor::rand(0f32, 1.0, (1, m, 3), &dev).unwrap();
-    let votes = net
-        .votes(&features, &pos2, &aligned, &queries, false)
-        .unwrap();
+    let votes = world_votes(&net, &features, &pos2, &aligned, &queries);
     for (raw, p) in [(&votes.0, &pts), (&votes.1, &mesh)] {
         let pt = rows(p, 1, &dev).unwrap();
         let (normal, _) = vote_plane(&pt, &VoteHeads::from_raw(raw).unwrap()).unwrap();
@@ -98,6 +117,67 @@ fn zero_initialised_votes_give_each_streams_svd_plane() {
         let rest: Vec<Vec<Vec<f32>>> = raw.narrow(2, 3, 4).unwrap().to_vec3().unwrap();
         assert!(rest[0].iter().flatten().all(|x| *x == 0.0));
     }
+}
+
+/// Votes of `net` for the cloud `pts` (observed) and `mesh` turned by `yaw` about +Y, each stream's frame fitted as
+/// the fusion stage fits it; the same features and queries for every yaw (the fused features are yaw-invariant).
+fn turned_votes(
+    net: &GaptDar,
+    features: &Tensor,
+    queries: &Tensor,
+    pts: &[[f32; 3]],
+    mesh: &[[f32; 3]],
+    yaw: f32,
+) -> (Tensor, Tensor) {
+    let dev = Device::Cpu;
+    let (pts, mesh) = (rotate_y(pts, yaw), rotate_y(mesh, yaw));
+    let (_, frames) = fit_clouds(&pts, 1, true, true);
+    let pos2 = rows(&pts, 1, &dev).unwrap();
+    let aligned = rows(&mesh, 1, &dev).unwrap();
+    net.votes(features, &pos2, &aligned, queries, &frames, false)
+        .unwrap()
+}
+
+#[test]
+fn votes_in_the_local_frame_turn_with_the_garment() {
+    let vm = VarMap::new();
+    let mut cfg = Config::tiny();
+    assert!(cfg.votes_local_frame && cfg.vote_svd_prior);
+    // random residuals: zero ones turn trivially
+    cfg.vote_zero_init = false;
+    let local = GaptDar::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    cfg.votes_local_frame = false;
+    let world = GaptDar::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    let dev = Device::Cpu;
+    let (n, m) = (64, 48);
+    let features = Tensor::randn(0f32, 1.0, (1, n, cfg.fusion.feature_dim), &dev).unwrap();
+    let queries = Tensor::rand(0f32, 1.0, (1, m, 3), &dev).unwrap();
+    // an elongated, tilted cloud: its canonical yaw is well defined
+    let (pts, mesh) = (cloud(n, 0.5, 0.1), cloud(m, -0.2, 0.7));
+    let yaw = 1.1f32;
+    // worst disagreement between the votes of the turned garment and the turned votes of the garment
+    let gap = |net: &GaptDar| -> f32 {
+        let (a0, a1) = turned_votes(net, &features, &queries, &pts, &mesh, 0.0);
+        let (b0, b1) = turned_votes(net, &features, &queries, &pts, &mesh, yaw);
+        let mut worst = 0f32;
+        for (a, b) in [(a0, b0), (a1, b1)] {
+            let a: Vec<Vec<f32>> = a.squeeze(0).unwrap().to_vec2().unwrap();
+            let b: Vec<Vec<f32>> = b.squeeze(0).unwrap().to_vec2().unwrap();
+            for (ra, rb) in a.iter().zip(&b) {
+                let want_n = rotate_y(&[[ra[0], ra[1], ra[2]]], yaw)[0];
+                let want_o = rotate_y(&[[ra[3], ra[4], ra[5]]], yaw)[0];
+                let want = [want_n.as_slice(), want_o.as_slice(), &ra[6..]].concat();
+                for (w, g) in want.iter().zip(rb) {
+                    worst = worst.max((w - g).abs());
+                }
+            }
+        }
+        worst
+    };
+    let (equivariant, not) = (gap(&local), gap(&world));
+    assert!(equivariant < 1e-4, "local-frame votes off by {equivariant}");
+    // the check can fail: task-space votes do not turn with the garment
+    assert!(not > 1e-2, "task-space votes turned too ({not})");
 }
 
 #[test]
@@ -248,4 +328,51 @@ fn coverage_fit_spreads_the_queries_over_the_footprint_and_keeps_a_covering_warp
         "{}",
         max_abs_diff(&theta, &zero)
     );
+}
+
+#[test]
+fn an_unsigned_prior_gives_the_same_votes_for_either_sign_of_the_svd_normal() {
+    let dev = Device::Cpu;
+    let residual = Tensor::new(
+        &[[[0.3f32, 0.1, -0.2], [0.0, 0.0, 0.0], [-0.1, 0.4, 0.05]]],
+        &dev,
+    )
+    .unwrap();
+    let s = Tensor::new(&[[[0.0f32, 0.6, 0.8]; 3]], &dev).unwrap();
+    let neg = s.neg().unwrap();
+    let unsigned = |p: &Tensor| add_prior(&residual, p, true).unwrap();
+    let votes: Vec<Vec<f32>> = unsigned(&s).squeeze(0).unwrap().to_vec2().unwrap();
+    // r·s = 0.06 − 0.16 < 0: −s; a zero residual: +s; r·s = 0.28 > 0: +s
+    let want = [[0.3, -0.5, -1.0], [0.0, 0.6, 0.8], [-0.1, 1.0, 0.85]];
+    for (got, want) in votes.iter().zip(want) {
+        for (g, w) in got.iter().zip(want) {
+            assert!((g - w).abs() < 1e-6, "{votes:?}");
+        }
+    }
+    // the second row differs (the zero residual's tie goes to the prior as given); the others do not
+    let flipped: Vec<Vec<f32>> = unsigned(&neg).squeeze(0).unwrap().to_vec2().unwrap();
+    for i in [0, 2] {
+        assert_eq!(votes[i], flipped[i]);
+    }
+    // the signed sum is not sign-free: it can fail
+    let a = add_prior(&residual, &s, false).unwrap();
+    let b = add_prior(&residual, &neg, false).unwrap();
+    assert!(max_abs_diff(&a, &b) > 1.0);
+}
+
+#[test]
+fn a_bounded_residual_is_the_residual_near_zero_and_never_beyond_the_bound() {
+    let dev = Device::Cpu;
+    let x = Tensor::new(&[-50f32, -0.3, -0.001, 0.0, 0.002, 0.05, 7.0], &dev).unwrap();
+    let y: Vec<f32> = bounded(&x, 0.1).unwrap().to_vec1().unwrap();
+    let xs: Vec<f32> = x.to_vec1().unwrap();
+    for (a, b) in xs.iter().zip(&y) {
+        assert!(b.abs() <= 0.1 + 1e-7, "{b}");
+        assert_eq!(a.signum(), b.signum());
+        assert!((b - 0.1 * (a / 0.1).tanh()).abs() < 1e-6);
+    }
+    assert!((y[2] - -0.001).abs() < 1e-6 && (y[4] - 0.002).abs() < 1e-6);
+    assert!((y[0] + 0.1).abs() < 1e-6 && (y[6] - 0.1).abs() < 1e-6);
+    // β = 0: unbounded
+    assert_eq!(bounded(&x, 0.0).unwrap().to_vec1::<f32>().unwrap(), xs);
 }

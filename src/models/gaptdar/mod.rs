@@ -215,14 +215,14 @@ impl GaptDar {
             )));
         }
         // The fusion stage sees the pair in its local frame (canonical yaw); the planes stay in task space.
-        let (local, _) = self.fusion.localise(x);
+        let (local, frames) = self.fusion.localise(x);
         let out = self.fusion.forward(&local, train)?;
         let [ce, rce, mesh_mse] = self.fusion.losses(&out, &local)?;
         let dev = &self.device;
         let pos2 = rows(&x.pos2, b, dev)?;
         let gt_q = rows(&x.gt_mesh_nocs, b, dev)?;
         let (aligned, fits) = self.prealign(&x.gt_mesh_nocs, &x.pos2, b)?;
-        let votes = self.votes(&out.features, &pos2, &aligned, &gt_q, train)?;
+        let votes = self.votes(&out.features, &pos2, &aligned, &gt_q, &frames, train)?;
         // GT planes: observed from the task-space mesh; mesh stream = the rest plane moved by the pre-alignment.
         let mut obs_planes = Vec::with_capacity(b);
         let mut mesh_planes = Vec::with_capacity(b);
@@ -334,7 +334,7 @@ impl GaptDar {
     /// One inference step: fusion, predicted planes, deformation.
     pub fn infer(&self, x: &Batch, refine_mesh: bool) -> Result<InferenceOutput> {
         let _span = tracing::info_span!("gaptdar.infer").entered();
-        let (local, _) = self.fusion.localise(x);
+        let (local, frames) = self.fusion.localise(x);
         let out = self.fusion.forward(&local, false)?;
         let b = x.batch_size;
         let dev = &self.device;
@@ -348,7 +348,7 @@ impl GaptDar {
         let (aligned, fits) = self.prealign(&queries, &x.pos2, b)?;
         let point_aligned = apply_fits(&fits, &tracked, b, dev)?;
         let q = rows(&queries, b, dev)?;
-        let votes = self.votes(&out.features, &pos2, &aligned, &q, false)?;
+        let votes = self.votes(&out.features, &pos2, &aligned, &q, &frames, false)?;
         let planes = self.predicted_planes(&pos2, &aligned, &votes)?;
         let deformed = self.deform(
             &out.features,

@@ -3,7 +3,10 @@
 //! GarmentTracking so that a network need not learn rotation equivariance about the table normal from scratch
 //! (docs/models.md, "canonical yaw").
 
+use candle_core::{Device, Tensor};
+
 use crate::geom::rotate_y;
+use crate::Result;
 
 /// Where local coordinates sit in the world: `local = rotate_y(p − centroid, yaw)`.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -128,4 +131,19 @@ pub fn to_local_clouds(rows: &[[f32; 3]], frames: &[LocalFrame]) -> Vec<[f32; 3]
         .zip(frames)
         .flat_map(|(c, f)| f.to_local(c))
         .collect()
+}
+
+/// One frame's yaw turn per batch element as a (B, 3, 3) tensor for row vectors (`v · M`, [`LocalFrame::rotation_rows`]):
+/// world → local directions, or local → world with `to_world`. Directions only: the centroid is not applied.
+pub fn turn_matrices(frames: &[LocalFrame], to_world: bool, dev: &Device) -> Result<Tensor> {
+    let sign = if to_world { -1.0 } else { 1.0 };
+    let m: Vec<f32> = frames
+        .iter()
+        .flat_map(|f| {
+            LocalFrame::rotation_rows(sign * f.yaw)
+                .into_iter()
+                .flatten()
+        })
+        .collect();
+    Ok(Tensor::from_vec(m, (frames.len(), 3, 3), dev)?)
 }

@@ -9,7 +9,7 @@ use super::voting::{vote_plane, VoteHeads};
 use super::{Deformation, Deformed, GaptDar, Projection};
 use crate::contracts::PlaneView;
 use crate::geom::knn::NearestNeighbors;
-use crate::geom::local_frame::LocalFrame;
+use crate::geom::local_frame::{turn_matrices, LocalFrame};
 use crate::geom::plane::Plane;
 use crate::geom::prealign::PreAlignment;
 use crate::nn::bins::{rows, to_rows, to_rows2};
@@ -64,22 +64,13 @@ impl GaptDar {
         train: bool,
     ) -> Result<(Tensor, Tensor)> {
         let _span = tracing::info_span!("gaptdar.votes").entered();
-        let (b, n, _) = pos2.dims3()?;
-        let m = aligned.dim(1)?;
+        let (n, m) = (pos2.dim(1)?, aligned.dim(1)?);
         // docs/gaptdar.md, "Votes in the local frame": the heads see and vote in the canonical-yaw frame
         let turns = if self.cfg.votes_local_frame {
-            let rot = |sign: f32| -> Result<Tensor> {
-                let r: Vec<f32> = frames
-                    .iter()
-                    .flat_map(|f| {
-                        LocalFrame::rotation_rows(sign * f.yaw)
-                            .into_iter()
-                            .flatten()
-                    })
-                    .collect();
-                Ok(Tensor::from_vec(r, (b, 3, 3), &self.device)?)
-            };
-            Some((rot(1.0)?, rot(-1.0)?))
+            Some((
+                turn_matrices(frames, false, &self.device)?,
+                turn_matrices(frames, true, &self.device)?,
+            ))
         } else {
             None
         };

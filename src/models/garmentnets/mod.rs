@@ -28,7 +28,7 @@ use crate::contracts::{
     Observation, PairBatch, PairSizes, PoseTracker, Prediction, Surface, Trainable,
 };
 use crate::geom::knn::check_points;
-use crate::geom::local_frame::{fit_clouds, LocalFrame};
+use crate::geom::local_frame::{fit_clouds, turn_matrices, LocalFrame};
 use crate::geom::marching_cubes::{
     gaussian_gradient_magnitude, marching_cubes, remove_faces_below,
 };
@@ -254,11 +254,7 @@ impl GarmentNets {
         let f = self.volume.read(&self.cfg, volume, queries, &self.device)?;
         // (B, Q, 3) in each frame's local coordinates
         let out = self.volume.warp_decoder.forward_t(&f, train)?;
-        let rot: Vec<f32> = frames
-            .iter()
-            .flat_map(|fr| LocalFrame::rotation_rows(-fr.yaw).into_iter().flatten())
-            .collect();
-        let rot = Tensor::from_vec(rot, (b, 3, 3), &self.device)?;
+        let rot = turn_matrices(frames, true, &self.device)?;
         let shift: Vec<[f32; 3]> = frames.iter().map(|fr| fr.centroid).collect();
         let shift = rows(&shift, b, &self.device)?;
         Ok(out

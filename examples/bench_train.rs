@@ -320,7 +320,12 @@ impl Case<'_> {
         } else {
             let warmup = if self.paper { 1 } else { 2 };
             let mut opt = candle_nn::AdamW::new(varmap.all_vars(), Default::default())?;
-            let pairs: Vec<usize> = (0..ds.len().saturating_sub(1)).collect();
+            // consecutive frames of one video (a pair across two videos would change the mesh topology)
+            let pairs: Vec<usize> = ds
+                .videos()
+                .iter()
+                .flat_map(|v| v.frames.start..v.frames.end.saturating_sub(1))
+                .collect();
             if pairs.is_empty() {
                 bail!("{} has fewer than two frames", ds.root().display());
             }

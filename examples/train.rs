@@ -259,7 +259,9 @@ fn run<M: Zoo>(args: Args) -> Result<()> {
     let device = common::device(args.cpu)?;
     eprintln!("model: {} (preset {preset})", M::NAME);
     let varmap = VarMap::new();
-    let mut model = M::build(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &device))?;
+    // Weights drawn from --seed (candle's CPU init cannot be seeded): the same command trains the same network.
+    let vb = gaptdar::nn::init::seeded_var_builder(&varmap, args.seed, DType::F32, &device);
+    let mut model = M::build(&cfg, vb)?;
     if let Some(r) = &args.resume {
         let ck = gaptdar::hub::resolve(r)?;
         let stored: M::Cfg = ck.config()?;

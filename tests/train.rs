@@ -187,3 +187,75 @@ fn trains_and_reports() {
     assert_eq!(r3.train_pairs, report.train_pairs + 1);
     assert_eq!(r3.val_pairs, report.val_pairs);
 }
+
+/// Every variable of `vm`, by name, as raw f32 values.
+fn weights(vm: &VarMap) -> Vec<(String, Vec<f32>)> {
+    let mut w: Vec<_> = vm
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| {
+            (
+                k.clone(),
+                v.as_tensor().flatten_all().unwrap().to_vec1().unwrap(),
+            )
+        })
+        .collect();
+    w.sort_by(|a, b| a.0.cmp(&b.0));
+    w
+}
+
+/// Builds a model from seeded weights, trains it three steps and returns its weights.
+fn trained_from_seed<M: gaptdar::contracts::Trainable>(
+    build: impl Fn(VarBuilder) -> M,
+    seed: u64,
+) -> Vec<(String, Vec<f32>)> {
+    let vm = VarMap::new();
+    let model = build(gaptdar::nn::init::seeded_var_builder(
+        &vm,
+        seed,
+        DType::F32,
+        &Device::Cpu,
+    ));
+    let opts = TrainOptions {
+        steps: 3,
+        batch_size: 2,
+        lr: 3e-3,
+        warmup_steps: 1,
+        val_every: 100,
+        seed,
+        ..TrainOptions::default()
+    };
+    train(&model, &vm, &[fixture()], &opts, |_| {}).unwrap();
+    weights(&vm)
+}
+
+#[test]
+fn the_same_seed_trains_the_same_weights() {
+    let gt = |vb: VarBuilder| {
+        let mut cfg = Config::tiny();
+        cfg.fusion.num_points = SIZES.num_points;
+        cfg.fusion.num_mesh_queries = SIZES.num_mesh_queries;
+        GarmentTracking::new(&cfg, vb).unwrap()
+    };
+    let gd = |vb: VarBuilder| {
+        let mut cfg = gaptdar::models::gaptdar::Config::tiny();
+        cfg.fusion.num_points = SIZES.num_points;
+        cfg.fusion.num_mesh_queries = SIZES.num_mesh_queries;
+        gaptdar::models::gaptdar::GaptDar::new(&cfg, vb).unwrap()
+    };
+    let a = trained_from_seed(gt, 11);
+    assert_eq!(
+        a,
+        trained_from_seed(gt, 11),
+        "GarmentTracking: same seed, other weights"
+    );
+    assert_ne!(a, trained_from_seed(gt, 12));
+    let b = trained_from_seed(gd, 11);
+    assert_eq!(
+        b,
+        trained_from_seed(gd, 11),
+        "GaPT-DAR: same seed, other weights"
+    );
+}

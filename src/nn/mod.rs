@@ -1,6 +1,6 @@
 //! Network building blocks shared by the models: sparse 3D convolution and the sparse ResUNet, dense 3D ops and
 //! the UNet3D, grid ops (scatter-max, trilinear sampling; 2-D splat, bilinear read-out, Sobel and the depth losses), point
-//! blocks, the Chamfer loss and attention.
+//! blocks, the Chamfer loss and attention; and a seeded weight initialisation (`init`).
 //!
 //! Every op here is differentiable with respect to its floating-point inputs and checked in `tests/nn_*.rs`
 //! against naive loops and f64 finite differences. See `docs/nn.md` for the decisions taken where the upstream
@@ -15,6 +15,7 @@ mod cuda;
 pub mod dense3d;
 pub mod grid;
 pub mod grid2d;
+pub mod init;
 pub mod ops;
 pub mod point;
 pub mod resunet;

@@ -1,16 +1,20 @@
 //! Stage 1 of GarmentNets: canonical coordinates — PointNet++ per-point features and the NOCS bin head.
 
 use super::Config;
+use crate::nn::attention::SeededDropout;
 use crate::nn::point::PointNet2;
 use crate::Result;
-use candle_core::{Device, Module, ModuleT, Tensor};
-use candle_nn::{Dropout, Linear, VarBuilder};
+use candle_core::{Device, Module, Tensor};
+use candle_nn::{Linear, VarBuilder};
+
+/// The dropout generator's seed (the network's weights are seeded by the trainer's `--seed`).
+const CANONICAL_DROPOUT_SEED: u64 = 0x6a7d;
 
 #[derive(Debug, Clone)]
 pub(super) struct CanonicalNet {
     backbone: PointNet2,
     head: [Linear; 2],
-    dropout: Dropout,
+    dropout: SeededDropout,
     nocs_head: Linear,
     /// The released global head (grip-point NOCS bins), when [`Config::grip_head`].
     grip_head: Option<[Linear; 2]>,
@@ -26,7 +30,8 @@ impl CanonicalNet {
                 candle_nn::linear(c, f, vb.pp("head.0"))?,
                 candle_nn::linear(f, f, vb.pp("head.1"))?,
             ],
-            dropout: Dropout::new(cfg.dropout),
+            // seeded (candle's dropout draws from the CPU's unseeded RNG): one command trains one network
+            dropout: SeededDropout::new(cfg.dropout as f64, CANONICAL_DROPOUT_SEED)?,
             nocs_head: candle_nn::linear(f, cfg.nocs_bins * 3, vb.pp("nocs_head"))?,
             grip_head: if cfg.grip_head {
                 let g = *cfg.pointnet2.global_mlp.last().unwrap_or(&0);

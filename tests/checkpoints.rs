@@ -195,8 +195,8 @@ fn check_category(
     last
 }
 
-// The category checkpoints (session 12, 2026-12-17; docs/models.md "Bundled checkpoints"). Measured with
-// `measure_category_checkpoints`; thresholds +25 %, and for the trackers' D_corr and D_chamf at most
+// The category checkpoints (session 12, 2026-12-17; the GaPT-DAR ones retrained in session 14; docs/models.md
+// "Bundled checkpoints"). Measured with `measure_category_checkpoints`; thresholds +25 %, and for the trackers' D_corr and D_chamf at most
 // nn-propagation's value on the same video (they must stay ahead of it). nn-propagation, D_nocs / D_corr / D_chamf:
 // pants 17.71 / 6.29 / 1.480, top 15.87 / 6.45 / 1.440, skirt 18.80 / 8.44 / 1.645.
 
@@ -213,12 +213,12 @@ fn garmenttracking_pants_meets_its_thresholds() {
 
 #[test]
 fn gaptdar_pants_meets_its_thresholds() {
-    // Measured 17.50 / 4.81 / 1.163 cm, planes 8.9° off GT.
+    // Measured 17.04 / 4.33 / 1.179 cm, planes 8.3° off GT (session 14's retrain).
     check_category(
         "gaptdar-pants",
         Category::Pants,
-        [21.88, 6.02, 1.454],
-        Some(11.1),
+        [21.30, 5.41, 1.474],
+        Some(10.4),
     );
 }
 
@@ -246,12 +246,12 @@ fn garmenttracking_top_meets_its_thresholds() {
 
 #[test]
 fn gaptdar_top_meets_its_thresholds() {
-    // Measured 15.14 / 4.65 / 1.120 cm, planes 8.1° off GT.
+    // Measured 15.13 / 5.96 / 1.122 cm, planes 5.8° off GT (session 14's retrain; D_corr capped at nn-propagation's).
     check_category(
         "gaptdar-top",
         Category::Top,
-        [18.93, 5.81, 1.400],
-        Some(10.1),
+        [18.91, 6.45, 1.402],
+        Some(7.2),
     );
 }
 
@@ -279,12 +279,12 @@ fn garmenttracking_skirt_meets_its_thresholds() {
 
 #[test]
 fn gaptdar_skirt_meets_its_thresholds() {
-    // Measured 18.77 / 6.26 / 1.316 cm, planes 7.0° off GT.
+    // Measured 18.35 / 6.25 / 1.335 cm, planes 7.6° off GT (session 14's retrain; D_chamf capped at nn-propagation's).
     check_category(
         "gaptdar-skirt",
         Category::Skirt,
-        [23.46, 7.82, 1.645],
-        Some(8.7),
+        [22.94, 7.81, 1.645],
+        Some(9.5),
     );
 }
 
@@ -299,28 +299,16 @@ fn garmentnets_skirt_meets_its_thresholds() {
     );
 }
 
-/// GaPT-DAR's `tiny()` as it was before session 13's voting switches (docs/gaptdar.md, "Session 13"): the preset
-/// the pants, top and skirt checkpoints were trained with.
-fn gaptdar_tiny_before_session_13() -> gaptdar::models::gaptdar::Config {
-    let mut cfg = gaptdar::models::gaptdar::Config::tiny();
-    cfg.vote_zero_init = false;
-    cfg.votes_local_frame = false;
-    cfg.vote_prior_unsigned = false;
-    cfg.vote_residual_bound = 0.0;
-    cfg
-}
-
 #[test]
 fn category_checkpoints_are_their_tiny_presets() {
     // All nine were trained with `Config::tiny()` (split layout: config.json + training.json); the three GaPT-DAR
-    // ones (session 12) before session 13's voting switches, which their config.json files load as off.
+    // ones retrained in session 14 with session 13's voting switches.
     for c in ["pants", "top", "skirt"] {
         let r = |m: &str| gaptdar::hub::resolve(&format!("{m}-{c}")).unwrap();
         let gt: gaptdar::models::garmenttracking::Config = r("garmenttracking").config().unwrap();
         assert_eq!(gt, gaptdar::models::garmenttracking::Config::tiny(), "{c}");
         let gd: gaptdar::models::gaptdar::Config = r("gaptdar").config().unwrap();
-        assert_eq!(gd, gaptdar_tiny_before_session_13(), "{c}");
-        assert_ne!(gd, gaptdar::models::gaptdar::Config::tiny(), "{c}");
+        assert_eq!(gd, gaptdar::models::gaptdar::Config::tiny(), "{c}");
         let gn: gaptdar::models::garmentnets::Config = r("garmentnets").config().unwrap();
         assert_eq!(gn, gaptdar::models::garmentnets::Config::tiny(), "{c}");
         assert!(r("gaptdar").training_path().exists(), "{c}: training.json");

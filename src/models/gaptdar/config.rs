@@ -244,6 +244,11 @@ pub struct Config {
     /// off: the TPS and the map alone, as printed (docs/gaptdar.md, "Per-query residual").
     #[serde(default)]
     pub query_residual: bool,
+    /// Not in the paper: the observed stream's 2D PointNet also sees each point's fused feature, undetached, so the
+    /// deformation loss trains the fusion stage as GarmentTracking's warp loss trains its own; off: `[(a, b) / r,
+    /// NOCS]` only (docs/gaptdar.md, "Session 14").
+    #[serde(default)]
+    pub deform_on_features: bool,
     /// Hidden widths of the θ regressor.
     pub regressor_hidden: [usize; 2],
     /// Depth map edge (H = W).
@@ -306,6 +311,7 @@ impl Config {
             vote_residual_bound: VOTE_RESIDUAL_BOUND,
             depth_residual: true,
             query_residual: false,
+            deform_on_features: false,
             regressor_hidden: [512, 256],
             depth_grid: 64,
             depth_channels: 64,
@@ -336,6 +342,7 @@ impl Config {
             vote_residual_bound: VOTE_RESIDUAL_BOUND,
             depth_residual: true,
             query_residual: false,
+            deform_on_features: false,
             regressor_hidden: [128, 64],
             depth_grid: 32,
             depth_channels: 16,

@@ -238,7 +238,15 @@ impl GaptDar {
         } else {
             None
         };
-        let (theta, fm) = self.tps_theta(&sw2, &sm2, point_nocs, queries, spn.as_ref(), train)?;
+        let (theta, fm) = self.tps_theta(
+            &sw2,
+            &sm2,
+            point_nocs,
+            queries,
+            features,
+            spn.as_ref(),
+            train,
+        )?;
         let iters = self.cfg.inference.coverage_iters;
         let theta = if train || iters == 0 {
             theta
@@ -308,21 +316,27 @@ impl GaptDar {
     /// §4.3: the 2D PointNet features of both projections (`sw2`, `sm2`: normalised plane coordinates), their
     /// correlation on the TPS control grid and the regressed θ (B, g², 2), started at the fit from the observed
     /// points' mesh-plane positions `spn` to their observed-plane ones where given ([`GaptDar::theta_start`]); and
-    /// the mesh stream's features (B, M, C).
+    /// the mesh stream's features (B, M, C). With `deform_on_features` the observed stream also sees the fused
+    /// `features` (B, N, f).
+    #[allow(clippy::too_many_arguments)]
     fn tps_theta(
         &self,
         sw2: &Tensor,
         sm2: &Tensor,
         point_nocs: &Tensor,
         queries: &Tensor,
+        features: &Tensor,
         spn: Option<&Tensor>,
         train: bool,
     ) -> Result<(Tensor, Tensor)> {
         let b = sw2.dim(0)?;
         let g = self.cfg.tps_grid;
-        let fw = self
-            .pointnet_observed
-            .forward_t(&Tensor::cat(&[sw2, point_nocs], 2)?, train)?;
+        let observed = if self.cfg.deform_on_features {
+            Tensor::cat(&[sw2, point_nocs, features], 2)?
+        } else {
+            Tensor::cat(&[sw2, point_nocs], 2)?
+        };
+        let fw = self.pointnet_observed.forward_t(&observed, train)?;
         let fm = self
             .pointnet_mesh
             .forward_t(&Tensor::cat(&[sm2, queries], 2)?, train)?;

@@ -376,3 +376,53 @@ fn a_bounded_residual_is_the_residual_near_zero_and_never_beyond_the_bound() {
     // β = 0: unbounded
     assert_eq!(bounded(&x, 0.0).unwrap().to_vec1::<f32>().unwrap(), xs);
 }
+
+#[test]
+fn deform_on_features_lets_the_deformation_loss_reach_the_fused_features() {
+    for on in [false, true] {
+        let vm = VarMap::new();
+        let mut cfg = Config::tiny();
+        cfg.deform_on_features = on;
+        let net =
+            GaptDar::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+        // The regressor's last layer starts at zero (θ = its start), which would stop every gradient: draw it.
+        for (name, var) in vm.data().lock().unwrap().iter() {
+            if name.starts_with("regressor.") {
+                var.set(&var.randn_like(0.0, 0.1).unwrap()).unwrap();
+            }
+        }
+        let dev = Device::Cpu;
+        let (n, m) = (64, 48);
+        let features =
+            candle_core::Var::randn(0f32, 1.0, (1, n, cfg.fusion.feature_dim), &dev).unwrap();
+        let sw2 = Tensor::rand(-0.9f32, 0.9, (1, n, 2), &dev).unwrap();
+        let sm2 = Tensor::rand(-0.9f32, 0.9, (1, m, 2), &dev).unwrap();
+        let point_nocs = Tensor::rand(0f32, 1.0, (1, n, 3), &dev).unwrap();
+        let queries = Tensor::rand(0f32, 1.0, (1, m, 3), &dev).unwrap();
+        let (theta, _) = net
+            .tps_theta(
+                &sw2,
+                &sm2,
+                &point_nocs,
+                &queries,
+                features.as_tensor(),
+                None,
+                true,
+            )
+            .unwrap();
+        let grads = theta.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        let reached = grads.get(features.as_tensor()).map(|g| {
+            g.abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        });
+        if on {
+            assert!(reached.is_some_and(|g| g > 0.0), "{reached:?}");
+        } else {
+            assert!(reached.is_none(), "{reached:?}");
+        }
+    }
+}

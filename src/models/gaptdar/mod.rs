@@ -137,8 +137,9 @@ impl GaptDar {
             )?,
             vote_mesh: VoteNet::new(6, cfg.vote_hidden, cfg.vote_zero_init, vb.pp("vote_mesh"))?,
             // (a, b) / radius and the point's NOCS: without the NOCS the correlation sees two silhouettes only
+            // (and, with `deform_on_features`, the fused feature)
             pointnet_observed: SharedMlp::new(
-                &[5, c1, c2],
+                &[5 + if cfg.deform_on_features { f } else { 0 }, c1, c2],
                 MlpOrder::BnRelu,
                 false,
                 vb.pp("pointnet_observed"),

@@ -150,12 +150,17 @@ fn gaptdar_and_garmentnets_shirt_are_their_tiny_presets() {
     assert_eq!(gn, gaptdar::models::garmentnets::Config::tiny());
 }
 
-/// Prints every category checkpoint's numbers and nn-propagation's on its category's test video (the values the
-/// thresholds below were set from): `cargo test --release --test checkpoints -- --ignored --nocapture measure`.
+/// Prints every bundled checkpoint's numbers and nn-propagation's on its category's test video (the values the
+/// thresholds were set from): `cargo test --release --test checkpoints -- --ignored --nocapture measure`.
 #[test]
 #[ignore]
 fn measure_category_checkpoints() {
-    for c in [Category::Pants, Category::Top, Category::Skirt] {
+    for c in [
+        Category::Shirt,
+        Category::Pants,
+        Category::Top,
+        Category::Skirt,
+    ] {
         for m in ["garmenttracking", "gaptdar", "garmentnets"] {
             let name = format!("{m}-{}", c.slug());
             if gaptdar::hub::resolve(&name).is_ok() {

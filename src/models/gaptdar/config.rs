@@ -246,7 +246,8 @@ pub struct Config {
     pub query_residual: bool,
     /// Not in the paper: the observed stream's 2D PointNet also sees each point's fused feature, undetached, so the
     /// deformation loss trains the fusion stage as GarmentTracking's warp loss trains its own; off: `[(a, b) / r,
-    /// NOCS]` only (docs/gaptdar.md, "Session 14").
+    /// NOCS]` only, as printed. Off in both presets: a tie on Shirt's val split, worse on the other three
+    /// categories' (docs/gaptdar.md, "Session 15").
     #[serde(default)]
     pub deform_on_features: bool,
     /// Hidden widths of the θ regressor.

@@ -64,11 +64,11 @@ fn overfits_one_pair_and_round_trips_through_a_checkpoint() {
     }
     let terms = model.forward_train(&batch).unwrap().terms;
     eprintln!("loss {first} -> {last}; {:?} -> {terms:?}", l0.terms);
-    // ≥ 4×: the SVD-prior votes and the observed-depth residual start the loss lower than plain heads would.
+    // ≥ 5×: the SVD-prior votes and the observed-depth residual start the loss lower than plain heads would.
     // Measured with the seeded draw of `model` (seed 0): 13.95 → 2.45 (5.7×, two threads), → 2.71 (5.2×, one);
-    // with candle's unseeded initialisation before session 15, 4.98–12× (a CI run failed the old 5× bar).
+    // with candle's unseeded initialisation before session 15, 4.98–12× (a CI run failed this bar at 4.98×).
     assert!(
-        last.is_finite() && last * 4.0 < first,
+        last.is_finite() && last * 5.0 < first,
         "loss {first} -> {last}"
     );
     // The deformation terms themselves fall, not only the fusion stage's.

@@ -205,3 +205,81 @@ fn both_models_share_one_fusion_stage() {
         .unwrap();
     assert!(d > 0.0);
 }
+
+#[test]
+fn aux_warp_field_trains_the_fusion_stage_as_garmenttracking_does() {
+    // With `aux_warp_field`, GaPT-DAR's loss reaches its fusion stage through exactly GarmentTracking's terms
+    // (CE, refined CE, mesh NOCS, warp field; the voting, TPS and depth heads see it detached or not at all), and a
+    // seeded draw builds the fusion stage and the warp field first in both models: same seed, same weights, same
+    // gradients. Without the switch the fusion stage's gradient differs (the comparison is not vacuous).
+    use candle_core::{Tensor, Var};
+    use std::collections::HashMap;
+    let ds = fixture();
+    let mut gt_cfg = gaptdar::models::garmenttracking::Config::tiny();
+    gt_cfg.fusion.num_points = 256;
+    gt_cfg.fusion.num_mesh_queries = 256;
+    let mut cfg = test_config();
+    cfg.aux_warp_field = Some(gt_cfg.warp.clone());
+    let seeded =
+        |vm: &VarMap| gaptdar::nn::init::seeded_var_builder(vm, 7, DType::F32, &Device::Cpu);
+    let (vm_gt, vm_gd, vm_off) = (VarMap::new(), VarMap::new(), VarMap::new());
+    let gt =
+        gaptdar::models::garmenttracking::GarmentTracking::new(&gt_cfg, seeded(&vm_gt)).unwrap();
+    let gd = GaptDar::new(&cfg, seeded(&vm_gd)).unwrap();
+    let off = GaptDar::new(&test_config(), seeded(&vm_off)).unwrap();
+    let batch = pair_batch(&ds, 1, gd.pair_sizes(), 3, Augment::RELEASED).unwrap();
+    let shared = |vm: &VarMap| -> HashMap<String, Var> {
+        vm.data()
+            .lock()
+            .unwrap()
+            .iter()
+            .filter(|(k, _)| {
+                ["predictor.", "refiner.", "warp."]
+                    .iter()
+                    .any(|p| k.starts_with(p))
+            })
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect()
+    };
+    let (vars_gt, vars_gd, vars_off) = (shared(&vm_gt), shared(&vm_gd), shared(&vm_off));
+    assert_eq!(vars_gt.len(), vars_gd.len());
+    assert!(vars_gt.keys().any(|k| k.starts_with("warp.")));
+    let max_abs = |t: &Tensor| {
+        t.abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    for (k, v) in &vars_gt {
+        let d = max_abs(&(v.as_tensor() - vars_gd[k].as_tensor()).unwrap());
+        assert_eq!(d, 0.0, "{k}: the seeded draws differ");
+    }
+    let grads = |m: &dyn Trainable| m.loss_t(&batch, true).unwrap().0.backward().unwrap();
+    let (g_gt, g_gd, g_off) = (grads(&gt), grads(&gd), grads(&off));
+    let (mut worst, mut off_diff, mut compared) = (0f32, 0f32, 0);
+    for (k, v) in &vars_gt {
+        let Some(a) = g_gt.get(v.as_tensor()) else {
+            continue;
+        };
+        let b = g_gd
+            .get(vars_gd[k].as_tensor())
+            .expect("GaPT-DAR's fusion stage gets a gradient");
+        let scale = max_abs(a).max(1e-6);
+        worst = worst.max(max_abs(&(a - b).unwrap()) / scale);
+        compared += 1;
+        if let Some(c) = vars_off.get(k).and_then(|v| g_off.get(v.as_tensor())) {
+            off_diff = off_diff.max(max_abs(&(a - c).unwrap()) / scale);
+        }
+    }
+    eprintln!(
+        "{compared} tensors: relative gradient gap {worst:.2e} (without the switch {off_diff:.2e})"
+    );
+    assert!(compared > 20, "{compared}");
+    assert!(worst < 1e-4, "relative gradient gap {worst}");
+    assert!(
+        off_diff > 1e-2,
+        "without the switch the gradients agree too: {off_diff}"
+    );
+}

@@ -29,9 +29,15 @@ fn test_config() -> Config {
     c
 }
 
+/// A model drawn from a fixed seed (`nn::init::seeded_var_builder`), so that the training bars below do not depend on
+/// candle's unseeded initialisation.
 fn model(cfg: &Config) -> (GarmentNets, VarMap) {
     let vm = VarMap::new();
-    let m = GarmentNets::new(cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    let m = GarmentNets::new(
+        cfg,
+        gaptdar::nn::init::seeded_var_builder(&vm, 0, DType::F32, &Device::Cpu),
+    )
+    .unwrap();
     (m, vm)
 }
 

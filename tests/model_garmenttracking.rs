@@ -62,8 +62,13 @@ fn overfits_one_pair_and_round_trips_through_a_checkpoint() {
     let ds = fixture();
     let cfg = test_config();
     let vm = VarMap::new();
-    let model =
-        GarmentTracking::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    // A fixed draw (`nn::init::seeded_var_builder`), so that the 10× bar below does not depend on candle's unseeded
+    // initialisation.
+    let model = GarmentTracking::new(
+        &cfg,
+        gaptdar::nn::init::seeded_var_builder(&vm, 0, DType::F32, &Device::Cpu),
+    )
+    .unwrap();
     let batch = pair_batch(&ds, 1, &cfg);
     let mut opt = candle_nn::AdamW::new(
         vm.all_vars(),
@@ -435,7 +440,7 @@ fn with_a_zero_decoder_the_warp_field_places_queries_at_the_base() {
     use gaptdar::models::garmenttracking::nocs_kernel_base;
     let ds = fixture();
     let cfg = test_config();
-    assert!(cfg.warp_base_knn > 0);
+    assert!(cfg.warp.warp_base_knn > 0);
     let vm = VarMap::new();
     let m =
         GarmentTracking::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
@@ -451,8 +456,8 @@ fn with_a_zero_decoder_the_warp_field_places_queries_at_the_base() {
         &b.pos2,
         &b.gt_mesh_nocs,
         1,
-        cfg.warp_base_knn,
-        cfg.warp_base_sigma,
+        cfg.warp.warp_base_knn,
+        cfg.warp.warp_base_sigma,
     )
     .unwrap();
     for (g, w) in got.iter().zip(&want) {
@@ -480,8 +485,8 @@ fn new_options_default_off_in_old_configs_and_are_checked() {
     assert_eq!(old.inference.decoding.soft_decode_window, 0);
     assert_eq!(old.inference.decoding.tracked_nocs_head, NocsHead::Refined);
     assert_eq!(old.inference.decoding.report_decode_window, None);
-    assert_eq!(old.warp_base_knn, 0);
-    assert_eq!(Config::paper().warp_base_knn, 0);
+    assert_eq!(old.warp.warp_base_knn, 0);
+    assert_eq!(Config::paper().warp.warp_base_knn, 0);
     assert_eq!(Config::paper().fusion.nocs_logit_prior, 0.0);
     let build = |c: &Config| {
         let vm = VarMap::new();
@@ -511,7 +516,7 @@ fn new_options_default_off_in_old_configs_and_are_checked() {
         matches!(build(&bad), Err(gaptdar::Error::Config(m)) if m.contains("report_decode_window"))
     );
     let mut bad = test_config();
-    bad.warp_base_sigma = 0.0;
+    bad.warp.warp_base_sigma = 0.0;
     assert!(matches!(build(&bad), Err(gaptdar::Error::Config(m)) if m.contains("warp_base_sigma")));
 }
 

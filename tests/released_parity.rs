@@ -192,12 +192,12 @@ fn garmenttracking_matches_the_released_code_stage_by_stage() {
         "argmax decoding"
     );
     // stage 3 piece by piece: per-point MLP + scatter-max, UNet3D, then the whole warp field
-    let d = cfg.volume_size;
+    let d = cfg.warp.volume_size;
     let point_mlp = SharedMlp::new(
         &[
             cfg.fusion.feature_dim + 6,
-            cfg.volume_hidden,
-            cfg.unet.in_channels,
+            cfg.warp.volume_hidden,
+            cfg.warp.unet.in_channels,
         ],
         MlpOrder::BnRelu,
         true,
@@ -226,7 +226,7 @@ fn garmenttracking_matches_the_released_code_stage_by_stage() {
         &volume,
         &fx.get("garmenttracking.out.volume"),
     );
-    let unet = UNet3D::new(&cfg.unet, vb.pp("warp.unet")).unwrap();
+    let unet = UNet3D::new(&cfg.warp.unet, vb.pp("warp.unet")).unwrap();
     assert_close(
         "UNet3D",
         &unet.forward(&volume).unwrap(),
@@ -269,7 +269,7 @@ fn each_garmenttracking_fix_changes_the_output() {
     };
     assert!(run(&base).1 <= TOL);
     let mut axes = base.clone();
-    axes.released_volume_axes = false;
+    axes.warp.released_volume_axes = false;
     let e = run(&axes).1;
     println!("warp with our axes: {e:.2e}");
     assert!(e > 1e-3, "volume axes");
@@ -472,7 +472,7 @@ fn converter_round_trips_the_lightning_checkpoint() {
         "config taken from the file: {card}"
     );
     let model = GarmentTracking::from_pretrained(out.to_str().unwrap(), &Device::Cpu).unwrap();
-    assert!(model.config().released_volume_axes && model.config().fusion.refiner_last_bn);
+    assert!(model.config().warp.released_volume_axes && model.config().fusion.refiner_last_bn);
     let x = gt_batch(&fx);
     let o = model.forward(&x, false).unwrap();
     let nocs = to_rows(&decode_bins(&o.refined_logits).unwrap()).unwrap();

@@ -115,8 +115,12 @@ fn trains_and_reports() {
     cfg.fusion.num_points = SIZES.num_points;
     cfg.fusion.num_mesh_queries = SIZES.num_mesh_queries;
     let vm = VarMap::new();
-    let model =
-        GarmentTracking::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    // A fixed draw (`nn::init::seeded_var_builder`): the loss bar below must not depend on candle's unseeded init.
+    let model = GarmentTracking::new(
+        &cfg,
+        gaptdar::nn::init::seeded_var_builder(&vm, 0, DType::F32, &Device::Cpu),
+    )
+    .unwrap();
     let opts = TrainOptions {
         steps: 60,
         batch_size: 2,
@@ -136,8 +140,8 @@ fn trains_and_reports() {
     assert_eq!(report.train_pairs + report.val_pairs, 3);
     let early: f32 = losses[..5].iter().sum::<f32>() / 5.0;
     let late: f32 = losses[55..].iter().sum::<f32>() / 5.0;
-    // Weights start from candle's unseeded initialisation, so the margin must hold for any draw: 60 steps give
-    // 0.50–0.56 over three draws (30 steps gave up to 0.77 and once failed CI).
+    // The weights are a seeded draw; the margin was also measured over three unseeded draws (0.50–0.56 at 60
+    // steps; 30 steps gave up to 0.77 and once failed CI), so it is not tuned to the one draw.
     eprintln!("loss {early} -> {late} ({:.2})", late / early);
     assert!(late < early * 0.75, "{early} -> {late}");
     // Validation (single pairs) ran in inference mode: every BatchNorm running statistic is still finite. (In

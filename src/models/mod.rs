@@ -8,6 +8,7 @@ pub mod gaptdar;
 pub mod garmentnets;
 pub mod garmenttracking;
 pub mod nn_propagation;
+pub mod warp_field;
 
 pub use nn_propagation::NearestNeighborTracker;
 

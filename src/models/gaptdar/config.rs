@@ -6,6 +6,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::hub::ModelConfig;
 use crate::models::fusion::{FusionConfig, NocsDecoding};
+use crate::models::warp_field::WarpFieldConfig;
 use crate::{Error, Result};
 
 /// The model name stored in `config.json`.
@@ -58,6 +59,14 @@ pub struct LossWeights {
     /// paper (docs/gaptdar.md, "Chamfer term"). 0 (absent in older `training.json`) = off.
     #[serde(default)]
     pub chamfer: f64,
+    /// GarmentTracking's warp-field MSE, for [`Config::aux_warp_field`] (absent in older `training.json`: its
+    /// weight there, 10).
+    #[serde(default = "warp_field_weight")]
+    pub warp_field: f64,
+}
+
+fn warp_field_weight() -> f64 {
+    10.0
 }
 
 /// How a GaPT-DAR checkpoint tracks (inference options; `config.json`'s `"inference"`): the fusion stage's
@@ -250,6 +259,14 @@ pub struct Config {
     /// categories' (docs/gaptdar.md, "Session 15").
     #[serde(default)]
     pub deform_on_features: bool,
+    /// Not in the paper, as in the released code (GarmentTracking's pipeline plus a TPS branch): GarmentTracking's
+    /// warp field trains alongside on the undetached fused features (tensor names `warp.*`, built right after the
+    /// fusion stage, teacher-forced with GT NOCS as GarmentTracking's; `LossWeights::warp_field`), so that the
+    /// shared fusion stage gets exactly the gradients GarmentTracking's gets; training only, inference never
+    /// reads it. Off (`None`, and absent) in both presets: worse D_corr on five of the eight (category, task) val
+    /// cells; it serves the controlled comparison of the deformation stages (docs/gaptdar.md, "Session 16").
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub aux_warp_field: Option<WarpFieldConfig>,
     /// Hidden widths of the θ regressor.
     pub regressor_hidden: [usize; 2],
     /// Depth map edge (H = W).
@@ -313,6 +330,7 @@ impl Config {
             depth_residual: true,
             query_residual: false,
             deform_on_features: false,
+            aux_warp_field: None,
             regressor_hidden: [512, 256],
             depth_grid: 64,
             depth_channels: 64,
@@ -344,6 +362,7 @@ impl Config {
             depth_residual: true,
             query_residual: false,
             deform_on_features: false,
+            aux_warp_field: None,
             regressor_hidden: [128, 64],
             depth_grid: 32,
             depth_channels: 16,
@@ -366,6 +385,9 @@ impl Config {
         self.inference
             .decoding
             .check(MODEL_NAME, self.fusion.nocs_bins)?;
+        if let Some(w) = &self.aux_warp_field {
+            w.check(MODEL_NAME)?;
+        }
         let t = &self.training;
         if self.tps_grid < 2 || self.depth_grid < 4 {
             return bad("tps_grid must be ≥ 2 and depth_grid ≥ 4".into());
@@ -408,6 +430,7 @@ impl LossWeights {
             depth_consistency: 1.0,
             depth_gradient: 1.0,
             chamfer: 0.0,
+            warp_field: warp_field_weight(),
         }
     }
 }

@@ -35,6 +35,7 @@ use crate::contracts::{
 use crate::geom::plane::Plane;
 use crate::geom::tps::Tps;
 use crate::models::fusion::{check_batch, Batch, FusionStage};
+use crate::models::warp_field::WarpField;
 use crate::nn::bins::{rows, to_rows};
 use crate::nn::chamfer::chamfer_distance;
 use crate::nn::grid2d::{depth_log_l1, sobel_gradient_loss, splat_bilinear, GridBox};
@@ -103,6 +104,7 @@ pub struct Losses {
 pub struct GaptDar {
     cfg: Config,
     fusion: FusionStage,
+    aux_warp: Option<WarpField>,
     vote_observed: VoteNet,
     vote_mesh: VoteNet,
     pointnet_observed: SharedMlp,
@@ -118,7 +120,7 @@ pub struct GaptDar {
 impl GaptDar {
     /// Builds the network; tensor names `predictor.*`, `refiner.*` (the fusion stage, as GarmentTracking's),
     /// `vote_observed.*`, `vote_mesh.*`, `pointnet_observed.*`, `pointnet_mesh.*`, `regressor.*`, `depth.*`,
-    /// `direct.*` (and `query_head.*` with `query_residual`).
+    /// `direct.*` (and `query_head.*` with `query_residual`, `warp.*` with `aux_warp_field`).
     pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
         cfg.check()?;
         let f = cfg.fusion.feature_dim;
@@ -128,6 +130,12 @@ impl GaptDar {
         Ok(Self {
             cfg: cfg.clone(),
             fusion: FusionStage::new(&cfg.fusion, vb.clone())?,
+            // Built second, as in GarmentTracking, so a seeded draw gives both models the same fusion and warp weights.
+            aux_warp: cfg
+                .aux_warp_field
+                .as_ref()
+                .map(|w| WarpField::new(w, f, vb.pp("warp")))
+                .transpose()?,
             // observed stream: [fused feature, xyz − centroid]; mesh stream: [aligned xyz − centroid, NOCS]
             vote_observed: VoteNet::new(
                 f + 3,
@@ -276,9 +284,24 @@ impl GaptDar {
             ("ce_ref", s(&rce)?),
             ("mesh", s(&mesh_mse)?),
         ];
-        let mut total = ((((&ce * w.nocs_ce)? + (&rce * w.refined_ce)?)?
-            + (&mesh_mse * w.mesh_nocs)?)?
-            + ((&lo.normal + &lm.normal)? * w.vote_normal)?)?;
+        let mut total =
+            (((&ce * w.nocs_ce)? + (&rce * w.refined_ce)?)? + (&mesh_mse * w.mesh_nocs)?)?;
+        // GarmentTracking's warp loss on the undetached fused features, as GarmentTracking computes it.
+        if let Some(warp) = &self.aux_warp {
+            let warped = warp.forward(
+                &out.features,
+                &local.gt_nocs2,
+                &local.pos2,
+                &local.gt_mesh_nocs,
+                b,
+                dev,
+                train,
+            )?;
+            let l = candle_nn::loss::mse(&warped, &rows(&local.gt_mesh_points, b, dev)?)?;
+            total = (total + (&l * w.warp_field)?)?;
+            terms.push(("warp", s(&l)?));
+        }
+        total = (total + ((&lo.normal + &lm.normal)? * w.vote_normal)?)?;
         total = ((total + ((&lo.offset + &lm.offset)? * w.vote_offset)?)?
             + ((&lo.heat + &lm.heat)? * w.vote_heat)?)?;
         terms.push(("vote_n", s(&(&lo.normal + &lm.normal)?)?));

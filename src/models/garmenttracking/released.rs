@@ -161,13 +161,13 @@ pub fn config_from_hparams(h: &Value) -> Result<Config> {
     if grid.len() != 3 || grid.iter().any(|&g| g != grid[0]) {
         return Err(bad(format!("grid_shape {grid:?} is not a cube")));
     }
-    c.volume_size = grid[0];
+    c.warp.volume_size = grid[0];
     let agg = list_at(h, &format!("{a}.nn_channels"))?;
     let [_, hidden, _] = fixed::<3>(agg, "volume_agg_params.nn_channels")?;
-    c.volume_hidden = hidden;
+    c.warp.volume_hidden = hidden;
     let u = "unet3d_params";
     expect(h, &format!("{u}.layer_order"), Value::from("gcr"))?;
-    c.unet = UNet3DConfig {
+    c.warp.unet = UNet3DConfig {
         in_channels: usize_at(h, &format!("{u}.in_channels"))?,
         out_channels: usize_at(h, &format!("{u}.out_channels"))?,
         f_maps: usize_at(h, &format!("{u}.f_maps"))?,
@@ -176,7 +176,7 @@ pub fn config_from_hparams(h: &Value) -> Result<Config> {
     };
     let dec = list_at(h, "surface_decoder_params.nn_channels")?;
     let [_, w1, w2, _] = fixed::<4>(dec, "surface_decoder_params.nn_channels")?;
-    c.warp_hidden = [w1, w2];
+    c.warp.warp_hidden = [w1, w2];
     c.check()?;
     Ok(c)
 }

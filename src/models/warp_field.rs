@@ -4,9 +4,10 @@
 //! it alongside as an auxiliary head, so that its fusion stage gets the gradient GarmentTracking's gets
 //! (`Config::aux_warp_field`, docs/gaptdar.md, "Session 16").
 
+use crate::models::fusion::Batch;
 use crate::nn::bins::{nocs_bin, rows};
 use crate::nn::dense3d::{UNet3D, UNet3DConfig};
-use crate::nn::grid::{grid_index, scatter_max_volume, trilinear_sample};
+use crate::nn::grid::{grid_index, sample_at_nocs, scatter_max_volume};
 use crate::nn::point::{MlpOrder, SharedMlp};
 use crate::{Error, Result};
 use candle_core::{Device, Module, Tensor};
@@ -70,13 +71,7 @@ impl WarpFieldConfig {
         WarpFieldConfig {
             volume_size: 16,
             volume_hidden: 64,
-            unet: UNet3DConfig {
-                in_channels: 32,
-                out_channels: 32,
-                f_maps: 8,
-                num_levels: 3,
-                num_groups: 4,
-            },
+            unet: UNet3DConfig::small(),
             warp_hidden: [64, 64],
             warp_centered: true,
             warp_base_knn: 8,
@@ -142,6 +137,26 @@ impl WarpField {
         })
     }
 
+    /// GarmentTracking's warp loss: the MSE of the queries' positions to their GT task-space positions, the field
+    /// teacher-forced with the GT point and mesh NOCS of `x` (the batch the fused `features` (B, N, f) came from,
+    /// in the fusion stage's frame). One function for both models, so their warp terms cannot drift apart.
+    pub fn teacher_forced_loss(&self, features: &Tensor, x: &Batch, train: bool) -> Result<Tensor> {
+        let (b, dev) = (x.batch_size, features.device());
+        let warped = self.forward(
+            features,
+            &x.gt_nocs2,
+            &x.pos2,
+            &x.gt_mesh_nocs,
+            b,
+            dev,
+            train,
+        )?;
+        Ok(candle_nn::loss::mse(
+            &warped,
+            &rows(&x.gt_mesh_points, b, dev)?,
+        )?)
+    }
+
     /// Task-space positions (B, M, 3) of `queries` (B·M NOCS rows), from features placed at `point_nocs`.
     #[allow(clippy::too_many_arguments)]
     pub fn forward(
@@ -200,20 +215,7 @@ impl WarpField {
         // (B, N, C) -> (B·N, C) -> volume (B, C, d, d, d) indexed [b, c, ix, iy, iz].
         let volume = scatter_max_volume(&h.reshape((b * n, c))?, &index, b, d)?;
         let volume = self.unet.forward(&volume)?;
-        // grid_sample's x reads the last axis (iz): pass (z, y, x) so every query axis reads its own axis, or
-        // (x, y, z) as released.
-        let grid: Vec<[f32; 3]> = queries
-            .iter()
-            .map(|q| {
-                let g = q.map(|v| v * 2.0 - 1.0);
-                if cfg.released_volume_axes {
-                    g
-                } else {
-                    [g[2], g[1], g[0]]
-                }
-            })
-            .collect();
-        let sampled = trilinear_sample(&volume, &rows(&grid, b, dev)?)?;
+        let sampled = sample_at_nocs(&volume, queries, cfg.released_volume_axes)?;
         let m = queries.len() / b;
         let shift = Tensor::from_vec(
             centroids.iter().flatten().copied().collect::<Vec<f32>>(),

@@ -288,3 +288,28 @@ pub fn trilinear_sample(volume: &Tensor, grid: &Tensor) -> Result<Tensor> {
     }
     out.ok_or_else(|| Error::invalid("trilinear_sample: no corners"))
 }
+
+/// [`trilinear_sample`] of a volume indexed `[b, c, ix, iy, iz]` (as [`scatter_max_volume`] fills it) at NOCS
+/// `queries` (B·M rows in [0, 1]³) → (B, M, C). grid_sample's x reads the last axis (iz), so each query is passed as
+/// (z, y, x) and every query axis reads its own axis; `released_axes` passes (x, y, z) as the released
+/// GarmentTracking and GarmentNets code do (query x then reads NOCS z; docs/compatibility.md).
+pub fn sample_at_nocs(
+    volume: &Tensor,
+    queries: &[[f32; 3]],
+    released_axes: bool,
+) -> Result<Tensor> {
+    let b = volume.dim(0)?;
+    let m = queries.len() / b.max(1);
+    let grid: Vec<f32> = queries
+        .iter()
+        .flat_map(|q| {
+            let g = q.map(|v| v * 2.0 - 1.0);
+            if released_axes {
+                g
+            } else {
+                [g[2], g[1], g[0]]
+            }
+        })
+        .collect();
+    trilinear_sample(volume, &Tensor::from_vec(grid, (b, m, 3), volume.device())?)
+}

@@ -288,16 +288,7 @@ impl GaptDar {
             (((&ce * w.nocs_ce)? + (&rce * w.refined_ce)?)? + (&mesh_mse * w.mesh_nocs)?)?;
         // GarmentTracking's warp loss on the undetached fused features, as GarmentTracking computes it.
         if let Some(warp) = &self.aux_warp {
-            let warped = warp.forward(
-                &out.features,
-                &local.gt_nocs2,
-                &local.pos2,
-                &local.gt_mesh_nocs,
-                b,
-                dev,
-                train,
-            )?;
-            let l = candle_nn::loss::mse(&warped, &rows(&local.gt_mesh_points, b, dev)?)?;
+            let l = warp.teacher_forced_loss(&out.features, &local, train)?;
             total = (total + (&l * w.warp_field)?)?;
             terms.push(("warp", s(&l)?));
         }

@@ -236,7 +236,7 @@ impl GarmentNets {
         queries: &[[f32; 3]],
         train: bool,
     ) -> Result<Tensor> {
-        let f = self.volume.read(&self.cfg, volume, queries, &self.device)?;
+        let f = self.volume.read(&self.cfg, volume, queries)?;
         Ok(self.volume.wnf_decoder.forward_t(&f, train)?.squeeze(2)?)
     }
 
@@ -251,7 +251,7 @@ impl GarmentNets {
     ) -> Result<Tensor> {
         let b = volume.dim(0)?;
         let q = queries.len() / b.max(1);
-        let f = self.volume.read(&self.cfg, volume, queries, &self.device)?;
+        let f = self.volume.read(&self.cfg, volume, queries)?;
         // (B, Q, 3) in each frame's local coordinates
         let out = self.volume.warp_decoder.forward_t(&f, train)?;
         let rot = turn_matrices(frames, true, &self.device)?;

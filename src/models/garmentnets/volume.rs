@@ -4,7 +4,7 @@
 use super::Config;
 use crate::nn::bins::{nocs_bin, rows};
 use crate::nn::dense3d::UNet3D;
-use crate::nn::grid::{grid_index, scatter_max_volume, trilinear_sample};
+use crate::nn::grid::{grid_index, sample_at_nocs, scatter_max_volume};
 use crate::nn::point::{MlpOrder, SharedMlp};
 use crate::Result;
 use candle_core::{Device, Module, Tensor};
@@ -89,22 +89,7 @@ impl VolumeNet {
         cfg: &Config,
         volume: &Tensor,
         queries: &[[f32; 3]],
-        dev: &Device,
     ) -> Result<Tensor> {
-        let b = volume.dim(0)?;
-        // grid_sample's x reads the last axis (iz): pass (z, y, x) so that each query axis reads its own axis,
-        // or (x, y, z) as released.
-        let grid: Vec<[f32; 3]> = queries
-            .iter()
-            .map(|q| {
-                let g = q.map(|v| v * 2.0 - 1.0);
-                if cfg.released_volume_axes {
-                    g
-                } else {
-                    [g[2], g[1], g[0]]
-                }
-            })
-            .collect();
-        trilinear_sample(volume, &rows(&grid, b, dev)?)
+        sample_at_nocs(volume, queries, cfg.released_volume_axes)
     }
 }

@@ -2,7 +2,9 @@
 //! and `paper` presets, with the peak resident memory of each, and prints a table (`--json FILE` writes the rows).
 //! Each (model, preset, phase) runs in a child process of its own, so that its peak RSS is its own and not the
 //! allocator's leftovers of an earlier case. Random weights; data: a Shirt folding video generated with a fixed
-//! seed, or `--data ROOT`.
+//! seed, or `--data ROOT`. `--shards N` times the library's trainer instead (`gaptdar::train::train_data_parallel`,
+//! each step's pairs over N threads, one model replica each; steps per second from its progress reports, with its
+//! cached plane targets and without a forward / backward split).
 //!
 //! ```text
 //! cargo run --release --example bench_train -- --data data/shirt-folding.zarr/Tshirt
@@ -46,6 +48,10 @@ struct Args {
     /// Frames tracked (of the first video; tracking is timed over them).
     #[arg(long, default_value_t = 12)]
     frames: usize,
+    /// Time the trainer's steps with each step's pairs split over this many threads (1: the trainer at one
+    /// thread) instead of the forward / backward breakdown.
+    #[arg(long)]
+    shards: Option<usize>,
     /// A VR-Folding-layout root; default: one generated 12-frame folding video.
     #[arg(long)]
     data: Option<PathBuf>,
@@ -70,6 +76,9 @@ struct Row {
     points: usize,
     queries: usize,
     batch: usize,
+    /// Threads of the trainer's data-parallel step (`--shards`; absent: the breakdown loop).
+    #[serde(default)]
+    shards: Option<usize>,
     /// Seconds per step (train phases).
     data_s: Option<f64>,
     forward_s: Option<f64>,
@@ -118,8 +127,8 @@ fn parent(args: &Args, root: &Path) -> Result<()> {
     // the first line names the device the children will use (each child probes it again for itself)
     let _device = common::device(args.cpu)?;
     let mut rows = Vec::new();
-    println!("| model | preset | phase | points / queries | batch | data | forward | backward + AdamW | step | tracking | peak RSS |");
-    println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
+    println!("| model | preset | phase | points / queries | batch | shards | data | forward | backward + AdamW | step | tracking | peak RSS |");
+    println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
     for preset in &args.presets {
         for model in &args.models {
             let kind: ModelKind = model.parse()?;
@@ -143,6 +152,9 @@ fn parent(args: &Args, root: &Path) -> Result<()> {
                 }
                 if let Some(s) = args.steps {
                     cmd.arg("--steps").arg(s.to_string());
+                }
+                if let Some(s) = args.shards {
+                    cmd.arg("--shards").arg(s.to_string());
                 }
                 if args.cpu {
                     cmd.arg("--cpu");
@@ -176,7 +188,7 @@ fn parent(args: &Args, root: &Path) -> Result<()> {
 fn print_row(r: &Row) {
     let s = |v: Option<f64>| v.map_or("—".to_string(), |v| format!("{v:.3} s"));
     println!(
-        "| {} | {} | {} | {} / {} | {} | {} | {} | {} | {} | {} | {:.0} MiB |",
+        "| {} | {} | {} | {} / {} | {} | {} | {} | {} | {} | {} | {} | {:.0} MiB |",
         r.model,
         r.preset,
         r.phase,
@@ -187,6 +199,7 @@ fn print_row(r: &Row) {
         } else {
             "—".into()
         },
+        r.shards.map_or("—".to_string(), |s| s.to_string()),
         s(r.data_s),
         s(r.forward_s),
         s(r.backward_s),
@@ -230,6 +243,7 @@ fn child(args: &Args, case: &str) -> Result<Row> {
         paper,
         batch: args.batch_size.unwrap_or(if paper { 1 } else { 4 }),
         steps: args.steps.unwrap_or(if paper { 1 } else { 4 }),
+        shards: args.shards,
         frames: args.frames,
         device: dev.clone(),
     };
@@ -240,7 +254,9 @@ fn child(args: &Args, case: &str) -> Result<Row> {
             } else {
                 gt::Config::tiny()
             };
-            case.run(gt::GarmentTracking::new(&cfg, vb)?, &varmap, &ds)
+            case.run(gt::GarmentTracking::new(&cfg, vb)?, &varmap, &ds, |vb| {
+                gt::GarmentTracking::new(&cfg, vb)
+            })
         }
         ModelKind::GaptDar => {
             let cfg = if paper {
@@ -248,7 +264,9 @@ fn child(args: &Args, case: &str) -> Result<Row> {
             } else {
                 gd::Config::tiny()
             };
-            case.run(gd::GaptDar::new(&cfg, vb)?, &varmap, &ds)
+            case.run(gd::GaptDar::new(&cfg, vb)?, &varmap, &ds, |vb| {
+                gd::GaptDar::new(&cfg, vb)
+            })
         }
         ModelKind::GarmentNets => {
             let cfg = if paper {
@@ -256,13 +274,18 @@ fn child(args: &Args, case: &str) -> Result<Row> {
             } else {
                 gn::Config::tiny()
             };
-            let mut m = gn::GarmentNets::new(&cfg, vb)?;
-            match phase {
-                "train-canonical" => m.set_stage(gn::Stage::Canonical),
-                "train-volume" => m.set_stage(gn::Stage::Volume),
-                _ => {}
-            }
-            case.run(m, &varmap, &ds)
+            let stage = match phase {
+                "train-volume" => gn::Stage::Volume,
+                _ => gn::Stage::Canonical,
+            };
+            let build = |vb: VarBuilder<'_>| {
+                let mut m = gn::GarmentNets::new(&cfg, vb)?;
+                if phase.starts_with("train") {
+                    m.set_stage(stage);
+                }
+                Ok(m)
+            };
+            case.run(build(vb)?, &varmap, &ds, build)
         }
         ModelKind::NnPropagation => bail!("nn-propagation has no training step"),
     }
@@ -275,16 +298,18 @@ struct Case<'a> {
     paper: bool,
     batch: usize,
     steps: usize,
+    shards: Option<usize>,
     frames: usize,
     device: Device,
 }
 
 impl Case<'_> {
-    fn run<M: Trainable + PoseTracker>(
+    fn run<M: Trainable + PoseTracker + Sync>(
         &self,
         mut model: M,
         varmap: &VarMap,
         ds: &Dataset,
+        replica: impl Fn(VarBuilder) -> gaptdar::Result<M>,
     ) -> Result<Row> {
         let sizes = model.pair_sizes();
         let mut row = Row {
@@ -294,6 +319,7 @@ impl Case<'_> {
             points: sizes.num_points,
             queries: sizes.num_mesh_queries,
             batch: self.batch,
+            shards: None,
             data_s: None,
             forward_s: None,
             backward_s: None,
@@ -317,6 +343,9 @@ impl Case<'_> {
                 .min(video.frames.start + self.frames.max(2));
             let run = track_video(ds, &video, &mut model, &opts)?;
             row.frames_per_s = Some(run.fps());
+        } else if let Some(shards) = self.shards {
+            row.shards = Some(shards.max(1));
+            row.step_s = Some(self.trainer_step(&model, varmap, ds, shards.max(1), replica)?);
         } else {
             let warmup = if self.paper { 1 } else { 2 };
             let mut opt = candle_nn::AdamW::new(varmap.all_vars(), Default::default())?;
@@ -359,5 +388,44 @@ impl Case<'_> {
         }
         row.peak_rss_mib = peak_rss_mib()?;
         Ok(row)
+    }
+
+    /// Seconds per step of `gaptdar::train::train_data_parallel` over `shards` threads: the mean of the timed
+    /// steps after the warm-ups, from the trainer's progress reports (one step more is run and not counted: the
+    /// last step validates).
+    fn trainer_step<M: Trainable + Sync>(
+        &self,
+        model: &M,
+        varmap: &VarMap,
+        ds: &Dataset,
+        shards: usize,
+        replica: impl Fn(VarBuilder) -> gaptdar::Result<M>,
+    ) -> Result<f64> {
+        let warmup = if self.paper { 1 } else { 2 };
+        let replicas = (1..shards)
+            .map(|_| {
+                let vm = gaptdar::train::parallel::replica_varmap(varmap)?;
+                let m = replica(VarBuilder::from_varmap(&vm, DType::F32, &self.device))?;
+                Ok((m, vm))
+            })
+            .collect::<gaptdar::Result<Vec<_>>>()?;
+        let opts = gaptdar::train::TrainOptions {
+            steps: warmup + self.steps + 1,
+            batch_size: self.batch,
+            warmup_steps: 1,
+            val_every: usize::MAX,
+            val_pairs: 1,
+            ..Default::default()
+        };
+        let mut elapsed = Vec::new();
+        gaptdar::train::train_data_parallel(
+            model,
+            varmap,
+            &replicas,
+            std::slice::from_ref(ds),
+            &opts,
+            |p| elapsed.push(p.elapsed_s),
+        )?;
+        Ok((elapsed[warmup + self.steps - 1] - elapsed[warmup - 1]) / self.steps.max(1) as f64)
     }
 }

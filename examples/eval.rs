@@ -100,6 +100,11 @@ struct Args {
     /// Score only the videos of these instances (comma-separated ids, as in the sample keys) of each --data root.
     #[arg(long, value_delimiter = ',')]
     instances: Vec<String>,
+    /// Track the videos of each row on this many threads, one tracker each (videos are independent: each is
+    /// seeded by its id). Every thread's library work runs at one rayon thread, so the results equal `--threads 1`
+    /// under `RAYON_NUM_THREADS=1`.
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
     /// Evaluate on the CPU even when built with CUDA.
     #[arg(long)]
     cpu: bool,
@@ -238,6 +243,7 @@ fn try_main() -> Result<()> {
         "--models names an empty model (comma-separated checkpoint names or paths)"
     );
     anyhow::ensure!(args.videos > 0, "--videos must be at least 1");
+    anyhow::ensure!(args.threads > 0, "--threads must be at least 1");
     anyhow::ensure!(args.frames >= 2, "--frames must be at least 2");
     for &noise in &args.noise {
         for &keep in &args.frame_keep {
@@ -268,7 +274,15 @@ fn try_main() -> Result<()> {
         for root in roots.iter().filter(|r| own.is_none_or(|c| c == r.category)) {
             for &noise in &args.noise {
                 for &keep in &args.frame_keep {
-                    rows.push(evaluate(&args, &mut variant, root, noise, keep)?);
+                    rows.push(evaluate(
+                        &args,
+                        &mut variant,
+                        root,
+                        noise,
+                        keep,
+                        &device,
+                        &overrides,
+                    )?);
                 }
             }
         }
@@ -300,8 +314,10 @@ fn evaluate(
     root: &Root,
     noise: u32,
     keep: f64,
+    device: &Device,
+    overrides: &Value,
 ) -> Result<Value> {
-    let name = &variant.name;
+    let name = &variant.name.clone();
     let videos = videos_of(args, root)?;
     let opts = common::track_options(
         variant.tracker.as_ref(),
@@ -319,11 +335,12 @@ fn evaluate(
             root.task
         ),
     )?;
+    let runs = track_videos(args, variant, root, &videos, &opts, device, overrides, &bar)?;
     let mut records = Vec::new();
     let mut used = 0;
     let mut first_error = None;
-    for v in &videos {
-        match track_video(&root.ds, v, variant.tracker.as_mut(), &opts) {
+    for (v, run) in videos.iter().zip(runs) {
+        match run {
             Ok(run) => {
                 records.extend(run.records);
                 used += 1;
@@ -339,7 +356,6 @@ fn evaluate(
                 first_error.get_or_insert(e);
             }
         }
-        bar.inc(1);
     }
     bar.finish_and_clear();
     if let Some(e) = first_error.filter(|_| records.is_empty()) {
@@ -366,6 +382,66 @@ fn evaluate(
         m.extend(s.metric_fields());
     }
     Ok(row)
+}
+
+/// Tracks `videos` in order with the variant's tracker, or, with `--threads N`, on N threads with trackers of
+/// their own built from the same checkpoint and arm (`gaptdar::track::track_videos`). The outcomes in video order.
+#[allow(clippy::too_many_arguments)]
+fn track_videos(
+    args: &Args,
+    variant: &mut Variant,
+    root: &Root,
+    videos: &[&gaptdar::data::Video],
+    opts: &TrackOptions,
+    device: &Device,
+    overrides: &Value,
+    bar: &indicatif::ProgressBar,
+) -> Result<Vec<gaptdar::Result<gaptdar::track::TrackRun>>> {
+    if args.threads == 1 {
+        return Ok(videos
+            .iter()
+            .map(|v| {
+                let r = track_video(&root.ds, v, variant.tracker.as_mut(), opts);
+                bar.inc(1);
+                r
+            })
+            .collect());
+    }
+    let (name, arm) = (&variant.name, (variant.projection, variant.deformation));
+    let make = || {
+        tracker_of(name, arm, device, overrides, !args.no_surfaces)
+            .map_err(|e| gaptdar::Error::InvalidInput(format!("{e:#}")))
+    };
+    Ok(gaptdar::track::track_videos(
+        &root.ds,
+        videos,
+        make,
+        opts,
+        args.threads,
+        |_| bar.inc(1),
+    )?)
+}
+
+/// A fresh tracker of checkpoint `name` (GaPT-DAR: with the ablation arm `(projection, deformation)`), as
+/// [`variants_of`] builds it.
+fn tracker_of(
+    name: &str,
+    arm: (Option<Projection>, Option<Deformation>),
+    device: &Device,
+    overrides: &Value,
+    surfaces: bool,
+) -> Result<Box<dyn PoseTracker>> {
+    let mut tracker: Box<dyn PoseTracker> = match arm {
+        (Some(p), Some(d)) => {
+            let ckpt = gaptdar::hub::resolve(name)?;
+            let base: GaptDar =
+                gaptdar::hub::load_checkpoint(&ckpt, device, overrides, GaptDar::new)?;
+            Box::new(base.with_ablation(p, d))
+        }
+        _ => load_tracker_with(name, device, overrides).with_context(|| format!("model {name}"))?,
+    };
+    tracker.set_surface_extraction(surfaces);
+    Ok(tracker)
 }
 
 /// The videos of `root` to score: all of a generated root; the `--split` of a `--data` root, restricted to

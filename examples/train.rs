@@ -24,7 +24,10 @@ use gaptdar::models::garmentnets::{GarmentNets, Stage};
 use gaptdar::models::garmenttracking::{Config, GarmentTracking};
 use gaptdar::models::ModelKind;
 use gaptdar::track::{track_video, GtCorrespondence, TrackOptions};
-use gaptdar::train::{model_card, train, Augment, CardInfo, TrainOptions, TrainReport};
+use gaptdar::train::parallel::replica_varmap;
+use gaptdar::train::{
+    model_card, train_data_parallel, Augment, CardInfo, TrainOptions, TrainReport,
+};
 use std::path::{Path, PathBuf};
 
 #[derive(Parser)]
@@ -104,6 +107,11 @@ struct Args {
     /// `--resume CKPT --only-stage volume` to continue stage 2 of a checkpoint.
     #[arg(long)]
     only_stage: Option<String>,
+    /// Split each step's pairs over this many threads, one model replica each (one per core; candle itself runs
+    /// at one thread). BatchNorm then normalises each shard by its own statistics, so the count is part of the
+    /// recipe: 1 reproduces the bundled checkpoints' commands.
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
     /// Train on the CPU even when built with CUDA.
     #[arg(long)]
     cpu: bool,
@@ -114,7 +122,7 @@ struct Args {
 
 /// What the trainer needs of a learned model of the zoo (`gaptdar::models::ModelKind` names them; the name is
 /// its config's `ModelConfig::MODEL`).
-trait Zoo: Trainable + PoseTracker + Clone + Sized {
+trait Zoo: Trainable + PoseTracker + Clone + Sized + Sync {
     type Cfg: ModelConfig + PartialEq;
     const NAME: &'static str = <Self::Cfg as ModelConfig>::MODEL;
     fn preset(preset: Preset) -> Self::Cfg;
@@ -281,7 +289,18 @@ fn run<M: Zoo>(args: Args) -> Result<()> {
         eprintln!("resumed from {}", ck.dir.display());
     }
     let parameters: usize = varmap.all_vars().iter().map(|v| v.elem_count()).sum();
-    let reports = train_stages(&args, &mut model, &varmap, &roots)?;
+    if args.threads == 0 {
+        bail!("--threads must be at least 1");
+    }
+    // Replicas share the parameters and own their BatchNorm statistics (gaptdar::train::parallel).
+    let mut replicas = (1..args.threads)
+        .map(|_| {
+            let vm = replica_varmap(&varmap)?;
+            let m = M::build(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &device))?;
+            Ok((m, vm))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let reports = train_stages(&args, &mut model, &varmap, &mut replicas, &roots)?;
     let mut report = reports[reports.len() - 1].1.clone();
     report.steps = reports.iter().map(|r| r.1.steps).sum();
     report.wall_seconds = reports.iter().map(|r| r.1.wall_seconds).sum();
@@ -299,7 +318,11 @@ fn run<M: Zoo>(args: Args) -> Result<()> {
             Vec::new()
         },
         parameters,
-        hardware: common::describe(&device),
+        hardware: match (args.threads, device.is_cpu()) {
+            (1, _) => common::describe(&device),
+            (n, true) => format!("CPU, {n} threads (one a shard)"),
+            (n, false) => format!("{}, {n} shards", common::describe(&device)),
+        },
         training: serde_json::to_string(&cfg.training_json()?)?,
         metrics: summary.as_ref(),
         metrics_protocol: protocol,
@@ -365,6 +388,7 @@ fn train_stages<M: Zoo>(
     args: &Args,
     model: &mut M,
     varmap: &VarMap,
+    replicas: &mut [(M, VarMap)],
     roots: &[Dataset],
 ) -> Result<Vec<(String, TrainReport)>> {
     let stages = M::stages();
@@ -417,6 +441,9 @@ fn train_stages<M: Zoo>(
             seed: args.seed,
         };
         model.set_stage(i);
+        for (r, _) in replicas.iter_mut() {
+            r.set_stage(i);
+        }
         if stages.len() > 1 {
             eprintln!(
                 "stage {} of {}: {stage} ({steps} steps)",
@@ -424,7 +451,7 @@ fn train_stages<M: Zoo>(
                 stages.len()
             );
         }
-        let report = train_with_progress(model, varmap, roots, &opts, stage)?;
+        let report = train_with_progress(model, varmap, replicas, roots, &opts, stage)?;
         reports.push((stage.to_string(), report));
     }
     Ok(reports)
@@ -434,13 +461,14 @@ fn train_stages<M: Zoo>(
 fn train_with_progress<M: Zoo>(
     model: &M,
     varmap: &VarMap,
+    replicas: &[(M, VarMap)],
     roots: &[Dataset],
     opts: &TrainOptions,
     stage: &str,
 ) -> Result<TrainReport> {
     let bar = common::progress(opts.steps as u64, "steps", format!("train {stage}"))?;
     let mut last_val = f32::NAN;
-    let report = train(model, varmap, roots, opts, |p| {
+    let report = train_data_parallel(model, varmap, replicas, roots, opts, |p| {
         if let Some(v) = p.val_loss {
             last_val = v;
         }

@@ -447,6 +447,59 @@ pub fn track_video(
     track_video_each(ds, video, tracker, opts, |_, _| true)
 }
 
+/// Tracks `videos` of `ds` on `threads` threads, video `i` on thread `i mod threads`, each thread with a tracker
+/// of its own from `make` and inside a one-thread rayon pool, and calls `done(i)` as video `i` ends. Videos are
+/// independent (each is seeded by its id and starts a fresh session), so the runs are those of [`track_video`] at
+/// one rayon thread, whatever `threads` is; the outcomes come in video order. Fails as a whole only when a
+/// tracker cannot be built (or a thread panics); a video that cannot be tracked is its own `Err`.
+pub fn track_videos(
+    ds: &Dataset,
+    videos: &[&Video],
+    make: impl Fn() -> Result<Box<dyn PoseTracker>> + Sync,
+    opts: &TrackOptions,
+    threads: usize,
+    done: impl Fn(usize) + Sync,
+) -> Result<Vec<Result<TrackRun>>> {
+    let threads = threads.clamp(1, videos.len().max(1));
+    let work = |j: usize| -> Result<Vec<(usize, Result<TrackRun>)>> {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .map_err(|e| Error::invalid(format!("tracking thread {j}: {e}")))?;
+        pool.install(|| {
+            let mut tracker = make()?;
+            Ok((j..videos.len())
+                .step_by(threads)
+                .map(|i| {
+                    let run = track_video(ds, videos[i], tracker.as_mut(), opts);
+                    done(i);
+                    (i, run)
+                })
+                .collect())
+        })
+    };
+    let mut outcomes: Vec<Option<Result<TrackRun>>> = (0..videos.len()).map(|_| None).collect();
+    let finished = std::thread::scope(|scope| -> Result<Vec<_>> {
+        let work = &work;
+        let others: Vec<_> = (1..threads).map(|j| scope.spawn(move || work(j))).collect();
+        let mut finished = vec![work(0)?];
+        for h in others {
+            finished.push(
+                h.join()
+                    .map_err(|_| Error::invalid("a tracking thread panicked"))??,
+            );
+        }
+        Ok(finished)
+    })?;
+    for (i, run) in finished.into_iter().flatten() {
+        outcomes[i] = Some(run);
+    }
+    Ok(outcomes
+        .into_iter()
+        .map(|o| o.expect("each video is tracked by one thread"))
+        .collect())
+}
+
 /// Tracks one video with `tracker`, handing each step's frame and metrics to `keep` as they come; the run keeps
 /// the frames for which it returns `true` (every record is kept). A long video tracked with `|_, _| false` holds
 /// no frame data, so its memory stays flat (the soak benchmark, `examples/bench_soak.rs`).

@@ -369,3 +369,82 @@ fn carried_nocs_of_the_wrong_length_are_a_typed_error() {
         "{e}"
     );
 }
+
+#[test]
+fn videos_tracked_on_threads_are_the_videos_tracked_one_by_one() {
+    use candle_core::{DType, Device};
+    use candle_nn::{VarBuilder, VarMap};
+    use gaptdar::models::garmenttracking::{Config, GarmentTracking};
+    let ds = fixture();
+    let videos: Vec<&gaptdar::data::Video> = ds.videos().iter().collect();
+    assert!(
+        videos.len() >= 2,
+        "the fixture has {} video(s)",
+        videos.len()
+    );
+    let mut cfg = Config::tiny();
+    cfg.fusion.num_points = 300;
+    cfg.fusion.num_mesh_queries = 200;
+    let opts = TrackOptions {
+        num_points: 300,
+        num_mesh_queries: 200,
+        voxel_size: cfg.fusion.voxel_size,
+        grip_intervals_only: false,
+        ..TrackOptions::default()
+    };
+    // One set of seeded weights; every thread's tracker reads the same variables (inference only).
+    let vm = VarMap::new();
+    let _ = GarmentTracking::new(
+        &cfg,
+        gaptdar::nn::init::seeded_var_builder(&vm, 3, DType::F32, &Device::Cpu),
+    )
+    .unwrap();
+    let make = || -> gaptdar::Result<Box<dyn PoseTracker>> {
+        Ok(Box::new(GarmentTracking::new(
+            &cfg,
+            VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu),
+        )?))
+    };
+    let finished = std::sync::atomic::AtomicUsize::new(0);
+    let count = |_| {
+        finished.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    };
+    let digits = |runs: Vec<gaptdar::Result<TrackRun>>| -> Vec<Vec<(String, u64, u64, u64)>> {
+        runs.into_iter()
+            .map(|r| {
+                r.unwrap()
+                    .records
+                    .iter()
+                    .map(|f| {
+                        (
+                            f.key.clone(),
+                            f.d_nocs.to_bits(),
+                            f.d_corr.to_bits(),
+                            f.d_chamf.to_bits(),
+                        )
+                    })
+                    .collect()
+            })
+            .collect()
+    };
+    let one = digits(track_videos(&ds, &videos, make, &opts, 1, count).unwrap());
+    let three = digits(track_videos(&ds, &videos, make, &opts, 3, count).unwrap());
+    assert_eq!(finished.into_inner(), 2 * videos.len());
+    assert_eq!(one.len(), videos.len());
+    assert!(one.iter().all(|v| !v.is_empty()));
+    assert_eq!(one, three, "threads changed a video's records");
+    // Each video is what track_video gives it alone (at one rayon thread).
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    let last = pool.install(|| {
+        let mut t = make().unwrap();
+        track_video(&ds, videos[videos.len() - 1], t.as_mut(), &opts)
+    });
+    assert_eq!(digits(vec![last]), one[videos.len() - 1..].to_vec());
+    // A tracker that cannot be built fails the whole call.
+    let broken =
+        || -> gaptdar::Result<Box<dyn PoseTracker>> { Err(Error::Config("no tracker".into())) };
+    assert!(track_videos(&ds, &videos, broken, &opts, 2, |_| {}).is_err());
+}

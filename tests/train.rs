@@ -210,10 +210,13 @@ fn weights(vm: &VarMap) -> Vec<(String, Vec<f32>)> {
     w
 }
 
-/// Builds a model from seeded weights, trains it three steps and returns its weights.
-fn trained_from_seed<M: gaptdar::contracts::Trainable>(
+/// Builds a model from seeded weights, trains it three steps (each step's pairs over `shards` threads) and returns
+/// its weights.
+fn trained_from_seed<M: gaptdar::contracts::Trainable + Sync>(
     build: impl Fn(VarBuilder) -> M,
     seed: u64,
+    batch_size: usize,
+    shards: usize,
 ) -> Vec<(String, Vec<f32>)> {
     let vm = VarMap::new();
     let model = build(gaptdar::nn::init::seeded_var_builder(
@@ -222,16 +225,45 @@ fn trained_from_seed<M: gaptdar::contracts::Trainable>(
         DType::F32,
         &Device::Cpu,
     ));
+    let replicas: Vec<(M, VarMap)> = (1..shards)
+        .map(|_| {
+            let r = parallel::replica_varmap(&vm).unwrap();
+            (
+                build(VarBuilder::from_varmap(&r, DType::F32, &Device::Cpu)),
+                r,
+            )
+        })
+        .collect();
     let opts = TrainOptions {
         steps: 3,
-        batch_size: 2,
+        batch_size,
         lr: 3e-3,
         warmup_steps: 1,
         val_every: 100,
         seed,
         ..TrainOptions::default()
     };
-    train(&model, &vm, &[fixture()], &opts, |_| {}).unwrap();
+    train_data_parallel(&model, &vm, &replicas, &[fixture()], &opts, |_| {}).unwrap();
+    for (_, r) in &replicas {
+        let (a, b) = (weights(r), weights(&vm));
+        let differ: Vec<&str> = a
+            .iter()
+            .zip(&b)
+            // Bit patterns: the refiner's mesh-head BatchNorm carries NaN running variances (docs/bad-input.md).
+            .filter(|(x, y)| {
+                x.0 != y.0
+                    || x.1
+                        .iter()
+                        .map(|v| v.to_bits())
+                        .ne(y.1.iter().map(|v| v.to_bits()))
+            })
+            .map(|(x, _)| x.0.as_str())
+            .collect();
+        assert!(
+            a.len() == b.len() && differ.is_empty(),
+            "a replica's variables left the model's: {differ:?}"
+        );
+    }
     weights(&vm)
 }
 
@@ -249,17 +281,193 @@ fn the_same_seed_trains_the_same_weights() {
         cfg.fusion.num_mesh_queries = SIZES.num_mesh_queries;
         gaptdar::models::gaptdar::GaptDar::new(&cfg, vb).unwrap()
     };
-    let a = trained_from_seed(gt, 11);
+    let a = trained_from_seed(gt, 11, 2, 1);
     assert_eq!(
         a,
-        trained_from_seed(gt, 11),
+        trained_from_seed(gt, 11, 2, 1),
         "GarmentTracking: same seed, other weights"
     );
-    assert_ne!(a, trained_from_seed(gt, 12));
-    let b = trained_from_seed(gd, 11);
+    assert_ne!(a, trained_from_seed(gt, 12, 2, 1));
+    let b = trained_from_seed(gd, 11, 2, 1);
     assert_eq!(
         b,
-        trained_from_seed(gd, 11),
+        trained_from_seed(gd, 11, 2, 1),
         "GaPT-DAR: same seed, other weights"
     );
+    // Two shards of two pairs: deterministic too, and another network than one shard of four (BatchNorm per shard:
+    // the shard count is a recipe). Compared bit for bit, so that a NaN would count as equal to itself.
+    let bits = |w: Vec<(String, Vec<f32>)>| -> Vec<(String, Vec<u32>)> {
+        w.into_iter()
+            .map(|(n, v)| (n, v.into_iter().map(f32::to_bits).collect()))
+            .collect()
+    };
+    let sharded = bits(trained_from_seed(gt, 11, 4, 2));
+    assert_eq!(
+        sharded,
+        bits(trained_from_seed(gt, 11, 4, 2)),
+        "GarmentTracking, two shards: same seed, other weights"
+    );
+    assert_ne!(sharded, bits(trained_from_seed(gt, 11, 4, 1)));
+}
+
+/// A model whose loss is a mean over pairs with nothing batch-coupled (a linear map of frame k's points onto
+/// frame k+1's GT NOCS), plus a BatchNorm whose output the loss ignores, so the sharded step must give the
+/// unsharded step's gradient and the running mean of all the step's rows.
+struct LinearProbe {
+    weight: candle_core::Tensor,
+    bn: candle_nn::BatchNorm,
+}
+
+impl LinearProbe {
+    fn new(vb: VarBuilder) -> Self {
+        LinearProbe {
+            weight: vb
+                .get_with_hints((3, 3), "weight", candle_nn::init::DEFAULT_KAIMING_NORMAL)
+                .unwrap(),
+            bn: candle_nn::batch_norm(3, 1e-5, vb.pp("bn")).unwrap(),
+        }
+    }
+}
+
+impl gaptdar::contracts::Trainable for LinearProbe {
+    fn pair_sizes(&self) -> PairSizes {
+        SIZES
+    }
+    fn loss_t(
+        &self,
+        batch: &gaptdar::contracts::PairBatch,
+        train: bool,
+    ) -> gaptdar::Result<(candle_core::Tensor, Vec<(&'static str, f32)>)> {
+        use candle_core::{ModuleT, Tensor};
+        let rows =
+            |v: &[[f32; 3]]| Tensor::from_vec(v.concat(), (v.len(), 3), &Device::Cpu).unwrap();
+        let x = rows(&batch.pos1);
+        let mse = (x.matmul(&self.weight)? - rows(&batch.gt_nocs2))?
+            .sqr()?
+            .mean_all()?;
+        let ignored = (self.bn.forward_t(&x, train)?.sum_all()? * 0.0)?;
+        let loss = (mse + ignored)?;
+        let value = loss.to_scalar::<f32>()?;
+        Ok((loss, vec![("mse", value)]))
+    }
+}
+
+#[test]
+fn a_sharded_step_gives_the_unsharded_gradient_and_running_mean() {
+    let opts = TrainOptions {
+        steps: 3,
+        batch_size: 8,
+        lr: 1e-2,
+        warmup_steps: 1,
+        val_every: 100,
+        seed: 4,
+        ..TrainOptions::default()
+    };
+    let run = |shards: usize| {
+        let vm = VarMap::new();
+        let model = LinearProbe::new(gaptdar::nn::init::seeded_var_builder(
+            &vm,
+            7,
+            DType::F32,
+            &Device::Cpu,
+        ));
+        let replicas: Vec<(LinearProbe, VarMap)> = (1..shards)
+            .map(|_| {
+                let r = parallel::replica_varmap(&vm).unwrap();
+                let m = LinearProbe::new(VarBuilder::from_varmap(&r, DType::F32, &Device::Cpu));
+                (m, r)
+            })
+            .collect();
+        let mut losses = Vec::new();
+        let report = train_data_parallel(&model, &vm, &replicas, &[fixture()], &opts, |p| {
+            losses.push(p.loss)
+        })
+        .unwrap();
+        assert_eq!(report.shards, shards);
+        // Every replica ends with the model's running statistics.
+        for (_, r) in &replicas {
+            let a = r.data().lock().unwrap()["bn.running_var"]
+                .as_tensor()
+                .to_vec1::<f32>()
+                .unwrap();
+            let b = vm.data().lock().unwrap()["bn.running_var"]
+                .as_tensor()
+                .to_vec1::<f32>()
+                .unwrap();
+            assert_eq!(a, b);
+        }
+        (weights(&vm), losses)
+    };
+    let (one, losses_one) = run(1);
+    let (two, losses_two) = run(2);
+    let (four, _) = run(4);
+    for (shards, other) in [(2, &two), (4, &four)] {
+        for ((name, a), (_, b)) in one.iter().zip(other.iter()) {
+            if name == "bn.running_var" {
+                continue; // per-shard variances leave out the between-shard spread (docs/models.md, "Data-parallel steps")
+            }
+            let gap = a
+                .iter()
+                .zip(b)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0f32, f32::max);
+            assert!(gap < 1e-5, "{shards} shards: {name} differs by {gap}");
+        }
+    }
+    for (a, b) in losses_one.iter().zip(&losses_two) {
+        assert!((a - b).abs() < 1e-5 * a.abs().max(1.0), "losses {a} vs {b}");
+    }
+    // The weights moved, so the comparison is not of the initial draw with itself.
+    let vm = VarMap::new();
+    let _ = LinearProbe::new(gaptdar::nn::init::seeded_var_builder(
+        &vm,
+        7,
+        DType::F32,
+        &Device::Cpu,
+    ));
+    let start = weights(&vm);
+    let at = start.iter().position(|(n, _)| n == "weight").unwrap();
+    // A shard of one pair is refused (its per-pair BatchNorm would see one row).
+    let vm = VarMap::new();
+    let model = LinearProbe::new(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu));
+    let r = parallel::replica_varmap(&vm).unwrap();
+    let replica = LinearProbe::new(VarBuilder::from_varmap(&r, DType::F32, &Device::Cpu));
+    let small = TrainOptions {
+        batch_size: 3,
+        ..opts.clone()
+    };
+    let e = train_data_parallel(&model, &vm, &[(replica, r)], &[fixture()], &small, |_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("at least 4 pairs"), "{e}");
+    // A replica that shares everything (a clone) or nothing (its own draw) is refused.
+    let vm = VarMap::new();
+    let model = LinearProbe::new(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu));
+    let own = VarMap::new();
+    let strangers = [
+        (
+            LinearProbe::new(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)),
+            vm.clone(),
+        ),
+        (
+            LinearProbe::new(VarBuilder::from_varmap(&own, DType::F32, &Device::Cpu)),
+            own.clone(),
+        ),
+    ];
+    for (stranger, fault) in strangers
+        .into_iter()
+        .zip(["shares the running statistic", "own copy"])
+    {
+        let e = train_data_parallel(&model, &vm, &[stranger], &[fixture()], &opts, |_| {})
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(fault), "{e}");
+    }
+    let moved = start[at]
+        .1
+        .iter()
+        .zip(&one[at].1)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max);
+    assert!(moved > 1e-3, "training moved the weight by {moved}");
 }

@@ -89,6 +89,13 @@ pub fn model_card(c: &CardInfo) -> String {
         );
     }
     s += "\n";
+    if r.shards > 1 {
+        s += &format!(
+            "Each step's pairs were split over {} threads, one model replica each (`gaptdar::train::parallel`: \
+             BatchNorm statistics per shard, the shards' gradients averaged).\n\n",
+            r.shards
+        );
+    }
     for (name, r) in stages {
         if !r.val_history.is_empty() {
             s += &format!("Validation loss ({name}): ");

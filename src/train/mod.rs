@@ -15,6 +15,7 @@
 
 pub mod card;
 pub mod pairs;
+pub mod parallel;
 pub mod targets;
 
 pub use card::{model_card, CardInfo};
@@ -123,6 +124,8 @@ pub struct TrainReport {
     pub val_history: Vec<(usize, f32)>,
     /// The options of the run.
     pub options: TrainOptions,
+    /// Data-parallel shards of each step ([`train_data_parallel`]; 1 = [`train`]).
+    pub shards: usize,
 }
 
 /// `(root, k, k2)` pairs of `roots`: training pairs (strides up to `opts.max_stride`) of the train split, and
@@ -171,15 +174,61 @@ fn split_pairs(
     Ok((train_pairs, val_pairs, val_from_split))
 }
 
-/// Trains `model` (whose variables live in `varmap`) on the frame pairs of `roots`.
-pub fn train(
-    model: &impl Trainable,
+/// Trains `model` (whose variables live in `varmap`) on the frame pairs of `roots`, one thread
+/// ([`train_data_parallel`] with no replicas).
+pub fn train<M: Trainable + Sync>(
+    model: &M,
     varmap: &VarMap,
+    roots: &[Dataset],
+    opts: &TrainOptions,
+    progress: impl FnMut(&Progress),
+) -> Result<TrainReport> {
+    train_data_parallel(model, varmap, &[], roots, opts, progress)
+}
+
+/// One pair of a step: `(root, k, k2, sampling seed)`.
+type Pick = (usize, usize, usize, u64);
+
+/// What one shard of a step gives back: its loss, its loss terms and the gradients of its loss.
+type ShardOutcome = (
+    f32,
+    Vec<(&'static str, f32)>,
+    candle_core::backprop::GradStore,
+);
+
+/// As [`train`], with each step's pairs split into `1 + replicas.len()` shards run on as many threads, `model`
+/// taking the first ([`parallel`]: each replica built like `model` — same config, same training stage — from a
+/// [`parallel::replica_varmap`] of `varmap`; BatchNorm statistics per shard; fails on a replica that does not
+/// share `model`'s parameters or shares its running statistics).
+/// The pairs, their sampling and the schedule are those of [`train`] with the same options; the step's gradient
+/// is the shard-size-weighted mean of the shards' gradients.
+pub fn train_data_parallel<M: Trainable + Sync>(
+    model: &M,
+    varmap: &VarMap,
+    replicas: &[(M, VarMap)],
     roots: &[Dataset],
     opts: &TrainOptions,
     mut progress: impl FnMut(&Progress),
 ) -> Result<TrainReport> {
+    if !replicas.is_empty() && opts.batch_size < 2 * (replicas.len() + 1) {
+        return Err(Error::Config(format!(
+            "{} shards need a batch of at least {} pairs (got {}): a shard of one pair gives the BatchNorm layers \
+             over per-pair features one row, whose variance is 0/0",
+            replicas.len() + 1,
+            2 * (replicas.len() + 1),
+            opts.batch_size
+        )));
+    }
     let (train_pairs, val_pairs, val_from_split) = split_pairs(roots, opts)?;
+    let models: Vec<&M> = std::iter::once(model)
+        .chain(replicas.iter().map(|(m, _)| m))
+        .collect();
+    let varmaps: Vec<&VarMap> = std::iter::once(varmap)
+        .chain(replicas.iter().map(|(_, v)| v))
+        .collect();
+    let statistics = parallel::RunningStatistics::new(&varmaps)?;
+    let pools = parallel::shard_pools(models.len())?;
+    statistics.broadcast_first()?;
     let sizes = model.pair_sizes();
     let targets = Targets::new();
     let params = candle_nn::ParamsAdamW {
@@ -187,31 +236,41 @@ pub fn train(
         weight_decay: opts.weight_decay,
         ..Default::default()
     };
-    let mut opt = candle_nn::AdamW::new(varmap.all_vars(), params)?;
+    let vars = varmap.all_vars();
+    let mut opt = candle_nn::AdamW::new(vars.clone(), params)?;
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
     let start = Instant::now();
     let mut val_history = Vec::new();
     let mut last_loss = f32::NAN;
     let mut step = 0;
-    let validate = || -> Result<f32> {
-        let mut sum = 0.0;
-        let n = val_pairs.len().min(opts.val_pairs.max(1));
-        for (i, &(r, k, k2)) in val_pairs.iter().take(n).enumerate() {
-            let b = pair_batch_with(
-                &targets,
-                &roots[r],
-                k,
-                k2,
-                sizes,
-                opts.seed.wrapping_add(i as u64),
-                // The released augmentation whatever the run's, so validation losses compare across runs.
-                Augment::RELEASED,
-            )?;
-            // Inference mode, as Lightning validates: single pairs through training-mode BatchNorm would overwrite
-            // its running statistics with the variance of one row (NaN; docs/bad-input.md).
-            sum += model.validation_loss(&b)?;
+    let batch_of = |picks: &[Pick], augment: Augment| -> Result<PairBatch> {
+        let mut batch = PairBatch::default();
+        for &(r, k, k2, seed) in picks {
+            batch.extend(pair_batch_with(
+                &targets, &roots[r], k, k2, sizes, seed, augment,
+            )?);
         }
-        Ok(sum / n as f32)
+        Ok(batch)
+    };
+    let validate = || -> Result<f32> {
+        let n = val_pairs.len().min(opts.val_pairs.max(1));
+        let picks: Vec<Pick> = val_pairs[..n]
+            .iter()
+            .enumerate()
+            .map(|(i, &(r, k, k2))| (r, k, k2, opts.seed.wrapping_add(i as u64)))
+            .collect();
+        // Inference mode, as Lightning validates: single pairs through training-mode BatchNorm would overwrite
+        // its running statistics with the variance of one row (NaN; docs/bad-input.md). The released augmentation
+        // whatever the run's, so validation losses compare across runs. Nothing is updated, so the shards' pairs
+        // may run on any replica; the sum runs in pair order.
+        let shard = |m: &M, picks: &[Pick]| -> Result<Vec<f32>> {
+            picks
+                .iter()
+                .map(|p| m.validation_loss(&batch_of(std::slice::from_ref(p), Augment::RELEASED)?))
+                .collect()
+        };
+        let losses = on_shards(&models, &pools, &picks, shard)?;
+        Ok(losses.into_iter().flatten().sum::<f32>() / n as f32)
     };
     while step < opts.steps {
         if opts
@@ -221,29 +280,55 @@ pub fn train(
             break;
         }
         let _span = tracing::info_span!("train.step", step).entered();
-        let mut batch = PairBatch::default();
-        for _ in 0..opts.batch_size.max(1) {
-            let (r, k, k2) = train_pairs[rng.random_range(0..train_pairs.len())];
-            batch.extend(pair_batch_with(
-                &targets,
-                &roots[r],
-                k,
-                k2,
-                sizes,
-                rng.random(),
-                opts.augment,
-            )?);
-        }
+        let picks: Vec<Pick> = (0..opts.batch_size.max(1))
+            .map(|_| {
+                let (r, k, k2) = train_pairs[rng.random_range(0..train_pairs.len())];
+                (r, k, k2, rng.random())
+            })
+            .collect();
         let lr = learning_rate(step, opts.steps, opts.lr, opts.warmup_steps);
         opt.set_learning_rate(lr);
-        let (loss, terms) = model.loss(&batch)?;
-        last_loss = loss.to_scalar::<f32>()?;
-        if !last_loss.is_finite() {
-            return Err(Error::invalid(format!(
-                "training diverged at step {step}: loss {last_loss}"
-            )));
-        }
-        tracing::info_span!("train.backward").in_scope(|| opt.backward_step(&loss))?;
+        let shard = |m: &M, picks: &[Pick]| -> Result<ShardOutcome> {
+            let (loss, terms) = m.loss(&batch_of(picks, opts.augment)?)?;
+            let value = loss.to_scalar::<f32>()?;
+            if !value.is_finite() {
+                return Err(Error::invalid(format!(
+                    "training diverged at step {step}: loss {value}"
+                )));
+            }
+            let grads = tracing::info_span!("train.backward").in_scope(|| loss.backward())?;
+            Ok((value, terms, grads))
+        };
+        let outcomes = on_shards(&models, &pools, &picks, shard)?;
+        let (loss, terms, grads) = if outcomes.len() == 1 {
+            outcomes.into_iter().next().expect("one shard")
+        } else {
+            let weights: Vec<f64> = parallel::shard_sizes(picks.len(), models.len())
+                .into_iter()
+                .map(|s| s as f64 / picks.len() as f64)
+                .collect();
+            let loss = outcomes
+                .iter()
+                .zip(&weights)
+                .map(|(o, &w)| o.0 as f64 * w)
+                .sum::<f64>() as f32;
+            let mut terms: Vec<(&'static str, f32)> =
+                outcomes[0].1.iter().map(|&(name, _)| (name, 0.0)).collect();
+            for (o, &w) in outcomes.iter().zip(&weights) {
+                for ((_, sum), &(_, v)) in terms.iter_mut().zip(&o.1) {
+                    *sum += (v as f64 * w) as f32;
+                }
+            }
+            let grads = parallel::merge_gradients(
+                outcomes.into_iter().map(|o| o.2).collect(),
+                &weights,
+                &vars,
+            )?;
+            statistics.average(&weights)?;
+            (loss, terms, grads)
+        };
+        last_loss = loss;
+        opt.step(&grads)?;
         step += 1;
         let val_loss =
             if !val_pairs.is_empty() && (step % opts.val_every.max(1) == 0 || step == opts.steps) {
@@ -275,5 +360,46 @@ pub fn train(
         final_train_loss: last_loss,
         val_history,
         options: opts.clone(),
+        shards: models.len(),
+    })
+}
+
+/// Runs `work` on contiguous shards of `picks` ([`parallel::shard_sizes`]), shard `j` on `models[j]` inside
+/// `pools[j]` (one thread each, so a shard's rayon work stays on its own core and splits as at one thread,
+/// whatever `RAYON_NUM_THREADS` says): the first from this thread, the others from scoped threads; the outcomes in
+/// shard order (the first error, in shard order). One shard runs here, without a pool.
+fn on_shards<M: Sync, T: Send>(
+    models: &[&M],
+    pools: &[rayon::ThreadPool],
+    picks: &[Pick],
+    work: impl Fn(&M, &[Pick]) -> Result<T> + Sync,
+) -> Result<Vec<T>> {
+    let sizes = parallel::shard_sizes(picks.len(), models.len());
+    let mut chunks = Vec::with_capacity(sizes.len());
+    let mut at = 0;
+    for s in sizes {
+        chunks.push(&picks[at..at + s]);
+        at += s;
+    }
+    if chunks.len() == 1 {
+        return Ok(vec![work(models[0], chunks[0])?]);
+    }
+    let work = &work;
+    std::thread::scope(|scope| {
+        let others: Vec<_> = chunks[1..]
+            .iter()
+            .zip(&models[1..])
+            .zip(&pools[1..])
+            .map(|((&chunk, &m), pool)| scope.spawn(move || pool.install(|| work(m, chunk))))
+            .collect();
+        let first = pools[0].install(|| work(models[0], chunks[0]));
+        let mut outcomes = vec![first];
+        for h in others {
+            outcomes.push(
+                h.join()
+                    .unwrap_or_else(|_| Err(Error::invalid("a training shard's thread panicked"))),
+            );
+        }
+        outcomes.into_iter().collect()
     })
 }

@@ -402,13 +402,13 @@ impl Case<'_> {
         replica: impl Fn(VarBuilder) -> gaptdar::Result<M>,
     ) -> Result<f64> {
         let warmup = if self.paper { 1 } else { 2 };
-        let replicas = (1..shards)
-            .map(|_| {
-                let vm = gaptdar::train::parallel::replica_varmap(varmap)?;
-                let m = replica(VarBuilder::from_varmap(&vm, DType::F32, &self.device))?;
-                Ok((m, vm))
-            })
-            .collect::<gaptdar::Result<Vec<_>>>()?;
+        let replicas = gaptdar::train::parallel::replicas(
+            varmap,
+            shards - 1,
+            DType::F32,
+            &self.device,
+            replica,
+        )?;
         let opts = gaptdar::train::TrainOptions {
             steps: warmup + self.steps + 1,
             batch_size: self.batch,

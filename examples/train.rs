@@ -24,7 +24,7 @@ use gaptdar::models::garmentnets::{GarmentNets, Stage};
 use gaptdar::models::garmenttracking::{Config, GarmentTracking};
 use gaptdar::models::ModelKind;
 use gaptdar::track::{track_video, GtCorrespondence, TrackOptions};
-use gaptdar::train::parallel::replica_varmap;
+use gaptdar::train::parallel::replicas;
 use gaptdar::train::{
     model_card, train_data_parallel, Augment, CardInfo, TrainOptions, TrainReport,
 };
@@ -293,13 +293,9 @@ fn run<M: Zoo>(args: Args) -> Result<()> {
         bail!("--threads must be at least 1");
     }
     // Replicas share the parameters and own their BatchNorm statistics (gaptdar::train::parallel).
-    let mut replicas = (1..args.threads)
-        .map(|_| {
-            let vm = replica_varmap(&varmap)?;
-            let m = M::build(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &device))?;
-            Ok((m, vm))
-        })
-        .collect::<Result<Vec<_>>>()?;
+    let mut replicas = replicas(&varmap, args.threads - 1, DType::F32, &device, |vb| {
+        M::build(&cfg, vb)
+    })?;
     let reports = train_stages(&args, &mut model, &varmap, &mut replicas, &roots)?;
     let mut report = reports[reports.len() - 1].1.clone();
     report.steps = reports.iter().map(|r| r.1.steps).sum();

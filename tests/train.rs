@@ -225,15 +225,10 @@ fn trained_from_seed<M: gaptdar::contracts::Trainable + Sync>(
         DType::F32,
         &Device::Cpu,
     ));
-    let replicas: Vec<(M, VarMap)> = (1..shards)
-        .map(|_| {
-            let r = parallel::replica_varmap(&vm).unwrap();
-            (
-                build(VarBuilder::from_varmap(&r, DType::F32, &Device::Cpu)),
-                r,
-            )
-        })
-        .collect();
+    let replicas = parallel::replicas(&vm, shards - 1, DType::F32, &Device::Cpu, |vb| {
+        Ok(build(vb))
+    })
+    .unwrap();
     let opts = TrainOptions {
         steps: 3,
         batch_size,
@@ -371,13 +366,10 @@ fn a_sharded_step_gives_the_unsharded_gradient_and_running_mean() {
             DType::F32,
             &Device::Cpu,
         ));
-        let replicas: Vec<(LinearProbe, VarMap)> = (1..shards)
-            .map(|_| {
-                let r = parallel::replica_varmap(&vm).unwrap();
-                let m = LinearProbe::new(VarBuilder::from_varmap(&r, DType::F32, &Device::Cpu));
-                (m, r)
-            })
-            .collect();
+        let replicas = parallel::replicas(&vm, shards - 1, DType::F32, &Device::Cpu, |vb| {
+            Ok(LinearProbe::new(vb))
+        })
+        .unwrap();
         let mut losses = Vec::new();
         let report = train_data_parallel(&model, &vm, &replicas, &[fixture()], &opts, |p| {
             losses.push(p.loss)

@@ -44,6 +44,24 @@ pub fn replica_varmap(varmap: &VarMap) -> Result<VarMap> {
     Ok(replica)
 }
 
+/// `count` replicas of the model whose variables live in `varmap`, each `build` over a [`replica_varmap`]: what
+/// [`super::train_data_parallel`] takes for `count + 1` shards.
+pub fn replicas<M>(
+    varmap: &VarMap,
+    count: usize,
+    dtype: candle_core::DType,
+    device: &candle_core::Device,
+    build: impl Fn(candle_nn::VarBuilder) -> Result<M>,
+) -> Result<Vec<(M, VarMap)>> {
+    (0..count)
+        .map(|_| {
+            let vm = replica_varmap(varmap)?;
+            let m = build(candle_nn::VarBuilder::from_varmap(&vm, dtype, device))?;
+            Ok((m, vm))
+        })
+        .collect()
+}
+
 /// The running statistics of `varmaps` (the model's first, then each replica's), by name, in name order.
 pub(super) struct RunningStatistics {
     /// Per name: the variable in each varmap.

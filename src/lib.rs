@@ -52,6 +52,7 @@ pub mod nn;
 pub mod output;
 pub mod plot;
 pub mod synth;
+pub mod threads;
 pub mod track;
 pub mod train;
 pub mod viz;

@@ -461,36 +461,19 @@ pub fn track_videos(
     done: impl Fn(usize) + Sync,
 ) -> Result<Vec<Result<TrackRun>>> {
     let threads = threads.clamp(1, videos.len().max(1));
-    let work = |j: usize| -> Result<Vec<(usize, Result<TrackRun>)>> {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(1)
-            .build()
-            .map_err(|e| Error::invalid(format!("tracking thread {j}: {e}")))?;
-        pool.install(|| {
-            let mut tracker = make()?;
-            Ok((j..videos.len())
-                .step_by(threads)
-                .map(|i| {
-                    let run = track_video(ds, videos[i], tracker.as_mut(), opts);
-                    done(i);
-                    (i, run)
-                })
-                .collect())
-        })
-    };
-    let mut outcomes: Vec<Option<Result<TrackRun>>> = (0..videos.len()).map(|_| None).collect();
-    let finished = std::thread::scope(|scope| -> Result<Vec<_>> {
-        let work = &work;
-        let others: Vec<_> = (1..threads).map(|j| scope.spawn(move || work(j))).collect();
-        let mut finished = vec![work(0)?];
-        for h in others {
-            finished.push(
-                h.join()
-                    .map_err(|_| Error::invalid("a tracking thread panicked"))??,
-            );
-        }
-        Ok(finished)
+    let pools = crate::threads::one_thread_pools(threads, "gaptdar-tracking")?;
+    let finished = crate::threads::run_in_pools(&pools, "tracking", |j| {
+        let mut tracker = make()?;
+        Ok((j..videos.len())
+            .step_by(threads)
+            .map(|i| {
+                let run = track_video(ds, videos[i], tracker.as_mut(), opts);
+                done(i);
+                (i, run)
+            })
+            .collect::<Vec<_>>())
     })?;
+    let mut outcomes: Vec<Option<Result<TrackRun>>> = (0..videos.len()).map(|_| None).collect();
     for (i, run) in finished.into_iter().flatten() {
         outcomes[i] = Some(run);
     }

@@ -384,22 +384,7 @@ fn on_shards<M: Sync, T: Send>(
     if chunks.len() == 1 {
         return Ok(vec![work(models[0], chunks[0])?]);
     }
-    let work = &work;
-    std::thread::scope(|scope| {
-        let others: Vec<_> = chunks[1..]
-            .iter()
-            .zip(&models[1..])
-            .zip(&pools[1..])
-            .map(|((&chunk, &m), pool)| scope.spawn(move || pool.install(|| work(m, chunk))))
-            .collect();
-        let first = pools[0].install(|| work(models[0], chunks[0]));
-        let mut outcomes = vec![first];
-        for h in others {
-            outcomes.push(
-                h.join()
-                    .unwrap_or_else(|_| Err(Error::invalid("a training shard's thread panicked"))),
-            );
-        }
-        outcomes.into_iter().collect()
+    crate::threads::run_in_pools(&pools[..chunks.len()], "training shard", |j| {
+        work(models[j], chunks[j])
     })
 }

@@ -166,21 +166,19 @@ pub(super) fn merge_gradients(
     let mut merged = shards.remove(0);
     for var in vars {
         let t = var.as_tensor();
-        let mut sum = merged
-            .remove(t)
-            .map(|g| g.affine(weights[0], 0.0))
-            .transpose()?;
-        for (store, &w) in shards.iter_mut().zip(&weights[1..]) {
-            if let Some(g) = store.remove(t) {
-                let term = g.affine(w, 0.0)?;
-                sum = Some(match sum {
-                    None => term,
-                    Some(s) => (s + term)?,
-                });
+        let mut present = Vec::with_capacity(weights.len());
+        let mut present_weights = Vec::with_capacity(weights.len());
+        for (g, &w) in std::iter::once(merged.remove(t))
+            .chain(shards.iter_mut().map(|store| store.remove(t)))
+            .zip(weights)
+        {
+            if let Some(g) = g {
+                present.push(g);
+                present_weights.push(w);
             }
         }
-        if let Some(g) = sum {
-            merged.insert(t, g);
+        if !present.is_empty() {
+            merged.insert(t, weighted_sum(present.iter(), &present_weights)?);
         }
     }
     Ok(merged)
@@ -199,13 +197,5 @@ pub(super) fn shard_pools(shards: usize) -> Result<Vec<rayon::ThreadPool>> {
     if shards < 2 {
         return Ok(Vec::new());
     }
-    (0..shards)
-        .map(|j| {
-            rayon::ThreadPoolBuilder::new()
-                .num_threads(1)
-                .thread_name(move |_| format!("gaptdar-shard-{j}"))
-                .build()
-                .map_err(|e| crate::Error::invalid(format!("training shard {j}'s thread: {e}")))
-        })
-        .collect()
+    crate::threads::one_thread_pools(shards, "gaptdar-shard")
 }

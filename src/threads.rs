@@ -1,8 +1,8 @@
 //! Work on the CPU's cores without candle's thread pool: each piece on a thread of its own, inside a one-thread
 //! rayon pool of its own, so its rayon work (the sparse convolutions' splits) stays on that core and splits as it
 //! does at one thread — the bytes of each piece do not depend on `RAYON_NUM_THREADS`. Used by the data-parallel
-//! trainer's shards ([`crate::train::train_data_parallel`]) and by videos tracked side by side
-//! ([`crate::track::track_videos`]).
+//! trainer's shards (`train::train_data_parallel`) and by videos tracked side by side (`track::track_videos`);
+//! it imports only the error type, so both can.
 
 use crate::error::{Error, Result};
 

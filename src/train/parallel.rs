@@ -134,7 +134,12 @@ impl RunningStatistics {
     /// Every varmap takes `Σ_j weights[j]·stat_j` (after a step: the shards' size-weighted mean; a fixed order).
     pub(super) fn average(&self, weights: &[f64]) -> Result<()> {
         for per_map in &self.vars {
-            let mean = weighted_sum(per_map.iter().map(|v| v.as_tensor()), weights)?;
+            let mean = weighted_sum(
+                per_map
+                    .iter()
+                    .map(|v| v.as_tensor().clone())
+                    .zip(weights.iter().copied()),
+            )?;
             for v in per_map {
                 v.set(&mean)?;
             }
@@ -143,10 +148,10 @@ impl RunningStatistics {
     }
 }
 
-/// `Σ_j weights[j]·t_j`, summed in order.
-fn weighted_sum<'a>(tensors: impl Iterator<Item = &'a Tensor>, weights: &[f64]) -> Result<Tensor> {
+/// `Σ_j w_j·t_j` over the `(t_j, w_j)` terms, summed in order.
+fn weighted_sum(terms: impl IntoIterator<Item = (Tensor, f64)>) -> Result<Tensor> {
     let mut sum: Option<Tensor> = None;
-    for (t, &w) in tensors.zip(weights) {
+    for (t, w) in terms {
         let term = t.affine(w, 0.0)?;
         sum = Some(match sum {
             None => term,
@@ -166,19 +171,13 @@ pub(super) fn merge_gradients(
     let mut merged = shards.remove(0);
     for var in vars {
         let t = var.as_tensor();
-        let mut present = Vec::with_capacity(weights.len());
-        let mut present_weights = Vec::with_capacity(weights.len());
-        for (g, &w) in std::iter::once(merged.remove(t))
+        let present: Vec<(Tensor, f64)> = std::iter::once(merged.remove(t))
             .chain(shards.iter_mut().map(|store| store.remove(t)))
-            .zip(weights)
-        {
-            if let Some(g) = g {
-                present.push(g);
-                present_weights.push(w);
-            }
-        }
+            .zip(weights.iter().copied())
+            .filter_map(|(g, w)| g.map(|g| (g, w)))
+            .collect();
         if !present.is_empty() {
-            merged.insert(t, weighted_sum(present.iter(), &present_weights)?);
+            merged.insert(t, weighted_sum(present)?);
         }
     }
     Ok(merged)

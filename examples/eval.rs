@@ -16,7 +16,10 @@
 //! setting) and `out/eval/results.md` (the paper's Table 1 layout, and Table 4 when several noise levels or
 //! frame-keep ratios are given), with pictures of them: `table1_<category>_<task>.png` (bars of D_corr, D_chamf,
 //! D_nocs per model) and, for several noise levels or frame-keep ratios, `robustness_{noise,keep}_<category>_<task>.png`
-//! (D_corr solid, D_nocs dashed, per model).
+//! (D_corr solid, D_nocs dashed, per model). Each row of results.json also holds its videos' own means
+//! (`per_video`) and the standard error of the per-video D_corr and D_chamf (`D_corr_cm_se`, `D_chamf_cm_se`), which
+//! results.md prints with the best and worst video: with a few videos one mirror swap moves a cell by centimetres,
+//! so differences inside about two standard errors are not a ranking (docs/results.md, "Sixteen videos").
 
 mod common;
 
@@ -26,7 +29,7 @@ use clap::{Parser, ValueEnum};
 use common::{CategoryArg, TaskArg};
 use gaptdar::contracts::PoseTracker;
 use gaptdar::data::{Category, Dataset, Split, Task};
-use gaptdar::metrics::Report;
+use gaptdar::metrics::{standard_error, Report};
 use gaptdar::models::gaptdar::{Deformation, GaptDar, Projection};
 use gaptdar::models::load_tracker_with;
 use gaptdar::track::{track_video, TrackOptions};
@@ -337,11 +340,21 @@ fn evaluate(
     )?;
     let runs = track_videos(args, variant, root, &videos, &opts, device, overrides, &bar)?;
     let mut records = Vec::new();
+    let mut per_video = Vec::new();
     let mut used = 0;
     let mut first_error = None;
     for (v, run) in videos.iter().zip(runs) {
         match run {
             Ok(run) => {
+                // Each video's own means: the cell's spread over videos (results.json "per_video").
+                let s = Report::new(run.records.clone()).summary;
+                per_video.push(json!({
+                    "video": run.video_id,
+                    "frames": s.frames,
+                    "D_corr_cm": s.d_corr_cm,
+                    "D_chamf_cm": s.d_chamf_cm,
+                    "D_nocs": s.d_nocs_cm,
+                }));
                 records.extend(run.records);
                 used += 1;
             }
@@ -380,6 +393,11 @@ fn evaluate(
     });
     if let Value::Object(m) = &mut row {
         m.extend(s.metric_fields());
+        for key in ["D_corr_cm", "D_chamf_cm"] {
+            let values: Vec<f64> = per_video.iter().map(|v| num(v, key)).collect();
+            m.insert(format!("{key}_se"), standard_error(&values).into());
+        }
+        m.insert("per_video".into(), per_video.into());
     }
     Ok(row)
 }
@@ -808,6 +826,32 @@ fn tables(rows: &[Value]) -> String {
                 label(r),
                 r["task"].as_str().unwrap_or(""),
                 num(r, key)
+            );
+        }
+    }
+    let spread: Vec<&Value> = rows
+        .iter()
+        .filter(base)
+        .filter(|r| r["D_corr_cm_se"].is_number())
+        .collect();
+    if !spread.is_empty() {
+        md += "\nSpread over videos (cm): the standard error of the per-video means (sample s.d. / √videos), and the best and worst video's D_corr; results.json's \"per_video\" has every video.\n\n";
+        md += "| category | model | task | videos | D_corr s.e. | D_chamf s.e. | best video D_corr | worst video D_corr |\n| --- | --- | --- | --- | --- | --- | --- | --- |\n";
+        for r in spread {
+            let per_video: Vec<f64> = r["per_video"]
+                .as_array()
+                .map(|v| v.iter().map(|v| num(v, "D_corr_cm")).collect())
+                .unwrap_or_default();
+            let best = per_video.iter().copied().fold(f64::INFINITY, f64::min);
+            let worst = per_video.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            md += &format!(
+                "| {} | {} | {} | {} | {:.2} | {:.2} | {best:.2} | {worst:.2} |\n",
+                r["category"].as_str().unwrap_or(""),
+                label(r),
+                r["task"].as_str().unwrap_or(""),
+                num(r, "videos"),
+                num(r, "D_corr_cm_se"),
+                num(r, "D_chamf_cm_se"),
             );
         }
     }

@@ -37,9 +37,10 @@ struct Args {
     /// Garment category of the generated video and of the default checkpoint.
     #[arg(long, default_value = "shirt", ignore_case = true)]
     category: CategoryArg,
-    /// Task of the generated video.
-    #[arg(long, default_value = "folding", ignore_case = true)]
-    task: TaskArg,
+    /// Task of the generated video (default: folding), or the task a --data root holds (VR-Folding roots do not
+    /// record it; only the printed label and metrics.json's "task" use it).
+    #[arg(long, ignore_case = true)]
+    task: Option<TaskArg>,
     /// Read this VR-Folding category root instead of generating a video.
     #[arg(long)]
     data: Option<PathBuf>,
@@ -92,7 +93,8 @@ fn try_main() -> Result<()> {
     let args = Args::parse();
     let _trace = common::tracing(args.tracing);
     let t0 = std::time::Instant::now();
-    let (category, task) = (args.category.0, args.task.0);
+    let category = args.category.0;
+    let task = args.task.map_or(Task::Folding, |t| t.0);
     if args.rerun.is_some() && !cfg!(feature = "rerun") {
         anyhow::bail!(
             "--rerun needs the rerun feature: cargo run --release --features rerun --example track -- --rerun FILE.rrd"
@@ -136,6 +138,19 @@ fn try_main() -> Result<()> {
     );
     let out = common::OutDir::create(&args.out, true)?;
     let ds = dataset(&args, out.path(), category, task)?;
+    // What the labels say: a --data root names its own category; its task only where --task gives it.
+    let (category, task) = match &args.data {
+        Some(_) => (ds.category().unwrap_or(category), args.task.map(|t| t.0)),
+        None => (category, Some(task)),
+    };
+    let scene = Scene {
+        category,
+        task,
+        label: match task {
+            Some(task) => format!("{category} {task}"),
+            None => format!("{category} ({})", ds.root().display()),
+        },
+    };
     let video = match &args.video {
         Some(id) => ds
             .videos()
@@ -195,8 +210,7 @@ fn try_main() -> Result<()> {
         baseline.as_ref(),
         model.as_ref(),
         &name,
-        category,
-        task,
+        &scene,
         out.path(),
     )?;
     draw(&ds, video, &run, out.path())?;
@@ -205,8 +219,9 @@ fn try_main() -> Result<()> {
         runs.push((b.model.as_str(), b.records.as_slice()));
     }
     let title = format!(
-        "{} on {category} {task}, video {}: per-frame errors{}",
+        "{} on {}, video {}: per-frame errors{}",
         run.model,
+        scene.label,
         run.video_id,
         if baseline.is_some() {
             " (dashed: baseline)"
@@ -245,6 +260,15 @@ fn try_main() -> Result<()> {
     Ok(())
 }
 
+/// What the tracked video shows, for the labels and metrics.json.
+struct Scene {
+    category: Category,
+    /// `None` for a `--data` root without `--task` (VR-Folding roots do not record it).
+    task: Option<Task>,
+    /// "shirt folding", or the category and the root's path.
+    label: String,
+}
+
 /// The video's root: `--data`, or one video generated now into `<out>/data` (a seed the training data never used).
 fn dataset(args: &Args, out: &Path, category: Category, task: Task) -> Result<Dataset> {
     if let Some(root) = &args.data {
@@ -273,8 +297,7 @@ fn report(
     baseline: Option<&TrackRun>,
     model: &dyn PoseTracker,
     checkpoint: &str,
-    category: Category,
-    task: Task,
+    scene: &Scene,
     out: &Path,
 ) -> Result<()> {
     let report = run.report();
@@ -302,10 +325,9 @@ fn report(
     let s = &report.summary;
     let acc = |k: &str| s.accuracy.get(k).copied().unwrap_or(f64::NAN);
     println!(
-        "\n{} on {} {} ({} frames, GT: {:?}): D_nocs {:.2} cm, D_chamf {:.2} cm, D_corr {:.2} cm, A@3cm {:.2}, A@5cm {:.2}, A@10cm {:.2}, {:.1} frames/s",
+        "\n{} on {} ({} frames, GT: {:?}): D_nocs {:.2} cm, D_chamf {:.2} cm, D_corr {:.2} cm, A@3cm {:.2}, A@5cm {:.2}, A@10cm {:.2}, {:.1} frames/s",
         model.name(),
-        category,
-        task,
+        scene.label,
         s.frames,
         run.gt,
         s.d_nocs_cm,
@@ -325,8 +347,8 @@ fn report(
     let mut metrics = serde_json::json!({
         "model": model.name(),
         "checkpoint": checkpoint,
-        "category": category.slug(),
-        "task": task.to_string(),
+        "category": scene.category.slug(),
+        "task": scene.task.map(|t| t.to_string()),
         "video": run.video_id,
         "frames": s.frames,
         "gt": run.gt,

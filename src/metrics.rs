@@ -135,6 +135,20 @@ pub fn accuracy(d_corr_per_frame: &[f64], t: f64) -> f64 {
     d_corr_per_frame.iter().filter(|&&d| d <= t).count() as f64 / d_corr_per_frame.len() as f64
 }
 
+/// The standard error of the mean of per-video values: the sample standard deviation (n − 1) over √n. A cell
+/// of a few videos is decided by its worst one (a mirror swap that never recovers costs ~30 cm on its frames), so
+/// eval reports this beside the pooled means to say how far they could move with other videos of the same kind.
+/// `None` below two values; NaN values propagate.
+pub fn standard_error(values: &[f64]) -> Option<f64> {
+    let n = values.len();
+    if n < 2 {
+        return None;
+    }
+    let mean = values.iter().sum::<f64>() / n as f64;
+    let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+    Some((var / n as f64).sqrt())
+}
+
 /// The metrics of one tracked frame, metres.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct FrameRecord {

@@ -107,14 +107,14 @@ fn garmenttracking_shirt_is_the_tiny_preset() {
 
 #[test]
 fn gaptdar_shirt_meets_its_thresholds() {
-    // Measured: D_nocs 22.07 cm, D_corr 5.62 cm, D_chamf 1.244 cm over 11 frames, voted planes 6.8° from the GT
-    // planes on average (session 18, run G30: two shards, 3600 steps; run G11: 22.99 / 6.24 / 1.21, 6.3°; run G6:
-    // 22.81 / 5.97 / 1.24, 7.3°; the checkpoint before session 8: 31.65 / 19.57 / 5.09). +25 %, which keeps D_corr
-    // and D_chamf below nearest-neighbour propagation's 8.33 / 1.59.
+    // Measured: D_nocs 22.07 cm, D_corr 5.58 cm, D_chamf 1.180 cm over 11 frames, voted planes 6.8° from the GT
+    // planes on average (session 19, run G31: two shards, 3600 steps, `layer_depth`; run G30, its twin without the
+    // head: 22.07 / 5.62 / 1.244; run G11: 22.99 / 6.24 / 1.21, 6.3°; the checkpoint before session 8: 31.65 /
+    // 19.57 / 5.09). +25 %, which keeps D_corr and D_chamf below nearest-neighbour propagation's 8.33 / 1.59.
     check_category(
         "gaptdar-shirt",
         Category::Shirt,
-        [27.59, 7.03, 1.56],
+        [27.59, 6.98, 1.48],
         Some(8.5),
     );
 }
@@ -139,7 +139,7 @@ fn garmentnets_shirt_meets_its_thresholds_and_draws_its_surface() {
 #[test]
 fn gaptdar_and_garmentnets_shirt_are_their_tiny_presets() {
     // Both were trained with `Config::tiny()`: GarmentNets' config.json is in the flat (pre-split) layout, GaPT-DAR's
-    // (retrained 2026-12-18, run G30) in the split one, its training settings in training.json.
+    // (retrained 2026-12-18, run G31, with `layer_depth`) in the split one, its training settings in training.json.
     let gd: gaptdar::models::gaptdar::Config = gaptdar::hub::resolve("gaptdar-shirt")
         .unwrap()
         .config()
@@ -315,7 +315,13 @@ fn category_checkpoints_are_their_tiny_presets() {
         let gt: gaptdar::models::garmenttracking::Config = r("garmenttracking").config().unwrap();
         assert_eq!(gt, gaptdar::models::garmenttracking::Config::tiny(), "{c}");
         let gd: gaptdar::models::gaptdar::Config = r("gaptdar").config().unwrap();
-        assert_eq!(gd, gaptdar::models::gaptdar::Config::tiny(), "{c}");
+        // Trained before session 19 turned `layer_depth` on in `tiny()` (docs/gaptdar.md, "Layered depth"): the
+        // preset otherwise; their retrain on the final recipe is issue 17's last step.
+        let before_layer_depth = gaptdar::models::gaptdar::Config {
+            layer_depth: false,
+            ..gaptdar::models::gaptdar::Config::tiny()
+        };
+        assert_eq!(gd, before_layer_depth, "{c}");
         let gn: gaptdar::models::garmentnets::Config = r("garmentnets").config().unwrap();
         assert_eq!(gn, gaptdar::models::garmentnets::Config::tiny(), "{c}");
         assert!(r("gaptdar").training_path().exists(), "{c}: training.json");

@@ -185,3 +185,15 @@ fn frame_record_combines() {
     assert!((r.d_corr - 0.01).abs() < 1e-7);
     assert!((r.d_chamf - 0.01).abs() < 1e-7);
 }
+
+#[test]
+fn standard_error_hand_computed() {
+    // 2, 4, 9: mean 5, squared deviations 9 + 1 + 16 = 26, sample variance 13, s.e. √(13 / 3).
+    let se = standard_error(&[2.0, 4.0, 9.0]).unwrap();
+    assert!((se - (13.0f64 / 3.0).sqrt()).abs() < 1e-12, "{se}");
+    // Equal values: no spread; one value: no estimate.
+    assert_eq!(standard_error(&[7.5; 4]), Some(0.0));
+    assert_eq!(standard_error(&[7.5]), None);
+    assert_eq!(standard_error(&[]), None);
+    assert!(standard_error(&[1.0, f64::NAN]).unwrap().is_nan());
+}

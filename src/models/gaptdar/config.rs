@@ -253,6 +253,13 @@ pub struct Config {
     /// off: the TPS and the map alone, as printed (docs/gaptdar.md, "Per-query residual").
     #[serde(default)]
     pub query_residual: bool,
+    /// Not in the paper: each query's depth moves off the single-valued depth map by a bounded residual (≤ 10 cm)
+    /// from what tells a hidden layer from the visible one at its warped position — its NOCS against the observed
+    /// points' NOCS there, the observed density there, its mesh-stream feature and read-out depth (tensor names
+    /// `layer_head.*`, last layer zero-initialised). The map holds one depth per plane cell, so a layer under the
+    /// visible one gets the visible one's depth (docs/gaptdar.md, "Layered depth"). Off: the map alone, as printed.
+    #[serde(default)]
+    pub layer_depth: bool,
     /// Not in the paper: the observed stream's 2D PointNet also sees each point's fused feature, undetached, so the
     /// deformation loss trains the fusion stage as GarmentTracking's warp loss trains its own; off: `[(a, b) / r,
     /// NOCS]` only, as printed. Off in both presets: a tie on Shirt's val split, worse on the other three
@@ -329,6 +336,7 @@ impl Config {
             vote_residual_bound: VOTE_RESIDUAL_BOUND,
             depth_residual: true,
             query_residual: false,
+            layer_depth: false,
             deform_on_features: false,
             aux_warp_field: None,
             regressor_hidden: [512, 256],
@@ -361,6 +369,7 @@ impl Config {
             vote_residual_bound: VOTE_RESIDUAL_BOUND,
             depth_residual: true,
             query_residual: false,
+            layer_depth: true,
             deform_on_features: false,
             aux_warp_field: None,
             regressor_hidden: [128, 64],

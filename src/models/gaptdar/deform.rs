@@ -26,6 +26,10 @@ const AFFINE_RIDGE: f64 = 0.01;
 /// Shirt (docs/gaptdar.md, "Coverage fit"; 1, 2 and 3 cm measured on the val split).
 const COVERAGE_OUTSIDE_M: f32 = 0.02;
 
+/// Bound (cm) of the layered-depth residual: about the spread of a hanging Shirt's layers along the plane normal
+/// (docs/gaptdar.md, "Layered depth").
+const LAYER_DEPTH_CM: f32 = 10.0;
+
 /// `β·tanh(x/β)` element-wise: `x` near 0, never beyond ±β; `β = 0`: `x` itself (docs/gaptdar.md, "Bounded
 /// residual").
 pub(super) fn bounded(x: &Tensor, beta: f32) -> Result<Tensor> {
@@ -256,6 +260,13 @@ impl GaptDar {
         // (B, M, 2), normalised observed-plane coordinates
         let warped = self.tps.warp(&sm2, &theta)?;
         let (depth_map, depth_cm) = self.depth_map(&sw, &sw2, &warped, &fm)?;
+        let depth_cm = match self.layer_head {
+            Some(_) => {
+                let x = self.layer_inputs(&sw2, point_nocs, queries, &warped, &fm, &depth_cm)?;
+                self.layer_depth(&x, depth_cm)?
+            }
+            None => depth_cm,
+        };
         let (warped, depth_cm) = self.query_offsets(&fm, warped, depth_cm)?;
         let dn = 100.0;
         let r = Tensor::from_vec(radius.clone(), (b, 1, 1), &self.device)?;
@@ -291,6 +302,47 @@ impl GaptDar {
             planes,
             aligned: aligned.clone(),
         })
+    }
+
+    /// With `layer_depth`, each query's read-out depth `depth_cm` (B, M, 1) plus a residual bounded by
+    /// [`LAYER_DEPTH_CM`] from the head on its inputs `x` ([`GaptDar::layer_inputs`]): where the query's NOCS and
+    /// the observed NOCS at its warped position disagree it lies on another layer than the visible one
+    /// (docs/gaptdar.md, "Layered depth"); else `depth_cm` unchanged.
+    fn layer_depth(&self, x: &Tensor, depth_cm: Tensor) -> Result<Tensor> {
+        let Some(head) = &self.layer_head else {
+            return Ok(depth_cm);
+        };
+        Ok((depth_cm + bounded(&head.forward(x)?, LAYER_DEPTH_CM)?)?)
+    }
+
+    /// The layered-depth head's input per query (B, M, C + 5): `[fm, query NOCS − observed NOCS at its warped
+    /// position, ln(1 + observed density there), depth / 10 cm]`, the observed NOCS (`point_nocs` at `sw2`) a
+    /// bilinear splat on the depth grid read back bilinearly at `warped`. The NOCS and positions enter detached:
+    /// the head trains itself, not the fusion stage or the warp.
+    fn layer_inputs(
+        &self,
+        sw2: &Tensor,
+        point_nocs: &Tensor,
+        queries: &Tensor,
+        warped: &Tensor,
+        fm: &Tensor,
+        depth_cm: &Tensor,
+    ) -> Result<Tensor> {
+        let (hw, unit) = (self.cfg.depth_grid, GridBox::unit());
+        let wd = warped.detach();
+        let splat = splat_bilinear(&sw2.detach(), &point_nocs.detach(), &unit, hw, hw)?;
+        let (nocs_map, _) = splat.mean(1e-3)?; // (B, 3, H, W)
+        let there = bilinear_sample(&nocs_map, &wd, &unit)?; // (B, M, 3)
+        let density = bilinear_sample(&splat.weight, &wd, &unit)?; // (B, M, 1)
+        Ok(Tensor::cat(
+            &[
+                fm,
+                &(queries.detach() - there)?,
+                &(density + 1.0)?.log()?,
+                &(depth_cm / 10.0)?,
+            ],
+            2,
+        )?)
     }
 
     /// With `query_residual`, each query's bounded offsets added to its warped position (B, M, 2; normalised,

@@ -181,6 +181,79 @@ fn votes_in_the_local_frame_turn_with_the_garment() {
 }
 
 #[test]
+fn layer_depth_starts_at_the_map_and_is_bounded() {
+    let vm = VarMap::new();
+    let mut cfg = Config::tiny();
+    cfg.layer_depth = true;
+    let net = GaptDar::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    let dev = Device::Cpu;
+    let (n, m) = (60, 40);
+    let c = cfg.pointnet2d[1];
+    let sw2 = Tensor::rand(-0.9f32, 0.9, (1, n, 2), &dev).unwrap();
+    let point_nocs = Tensor::rand(0f32, 1.0, (1, n, 3), &dev).unwrap();
+    let queries = Tensor::rand(0f32, 1.0, (1, m, 3), &dev).unwrap();
+    let fm = Tensor::randn(0f32, 1.0, (1, m, c), &dev).unwrap();
+    let warped = Tensor::rand(-0.9f32, 0.9, (1, m, 2), &dev).unwrap();
+    let depth = Tensor::rand(-5f32, 5.0, (1, m, 1), &dev).unwrap();
+    let x = net
+        .layer_inputs(&sw2, &point_nocs, &queries, &warped, &fm, &depth)
+        .unwrap();
+    let run = || net.layer_depth(&x, depth.clone()).unwrap();
+    // The last layer starts at zero: the map's depth alone.
+    assert_eq!(max_abs_diff(&run(), &depth), 0.0);
+    // The disagreement channels: one observed point with NOCS (0.2, 0.4, 0.6) and a query warped onto it with NOCS
+    // (0.5, 0.5, 0.5) read (0.3, 0.1, −0.1); a query far from it reads its own NOCS (nothing observed there) and
+    // zero density.
+    let one = Tensor::new(&[[[0.1f32, -0.2]]], &dev).unwrap();
+    let one_nocs = Tensor::new(&[[[0.2f32, 0.4, 0.6]]], &dev).unwrap();
+    let q = Tensor::new(&[[[0.5f32, 0.5, 0.5], [0.5, 0.5, 0.5]]], &dev).unwrap();
+    let at = Tensor::new(&[[[0.1f32, -0.2], [0.8, 0.8]]], &dev).unwrap();
+    let f2 = Tensor::zeros((1, 2, c), DType::F32, &dev).unwrap();
+    let d2 = Tensor::zeros((1, 2, 1), DType::F32, &dev).unwrap();
+    let x: Vec<Vec<f32>> = net
+        .layer_inputs(&one, &one_nocs, &q, &at, &f2, &d2)
+        .unwrap()
+        .squeeze(0)
+        .unwrap()
+        .to_vec2()
+        .unwrap();
+    let near = &x[0][c..c + 4];
+    for (got, want) in near.iter().zip([0.3f32, 0.1, -0.1]) {
+        assert!((got - want).abs() < 1e-5, "{near:?}");
+    }
+    assert!(
+        near[3] > 0.1,
+        "density where the point was splatted: {near:?}"
+    );
+    let far = &x[1][c..c + 4];
+    assert_eq!(far, &[0.5, 0.5, 0.5, 0.0], "{far:?}");
+    // A saturated head moves each query by the bound exactly, never more.
+    let vars = vm.data().lock().unwrap();
+    vars["layer_head.layers.2.bias"]
+        .set(&Tensor::new(&[1e3f32], &dev).unwrap())
+        .unwrap();
+    drop(vars);
+    let moved: Vec<Vec<f32>> = (run() - &depth)
+        .unwrap()
+        .squeeze(0)
+        .unwrap()
+        .to_vec2()
+        .unwrap();
+    for d in &moved {
+        assert!((d[0] - LAYER_DEPTH_CM).abs() < 1e-4, "{d:?}");
+    }
+    // Without the switch there is no head (checkpoints before it load as they were trained).
+    let mut off = Config::tiny();
+    off.layer_depth = false;
+    let off = GaptDar::new(
+        &off,
+        VarBuilder::from_varmap(&VarMap::new(), DType::F32, &dev),
+    )
+    .unwrap();
+    assert!(off.layer_head.is_none());
+}
+
+#[test]
 fn query_residual_starts_at_zero_and_is_bounded() {
     let vm = VarMap::new();
     let mut cfg = Config::tiny();

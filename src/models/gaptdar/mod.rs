@@ -114,13 +114,15 @@ pub struct GaptDar {
     depth: DepthNet,
     direct: PlainMlp,
     query_head: Option<PlainMlp>,
+    layer_head: Option<PlainMlp>,
     device: Device,
 }
 
 impl GaptDar {
     /// Builds the network; tensor names `predictor.*`, `refiner.*` (the fusion stage, as GarmentTracking's),
     /// `vote_observed.*`, `vote_mesh.*`, `pointnet_observed.*`, `pointnet_mesh.*`, `regressor.*`, `depth.*`,
-    /// `direct.*` (and `query_head.*` with `query_residual`, `warp.*` with `aux_warp_field`).
+    /// `direct.*` (and `query_head.*` with `query_residual`, `layer_head.*` with `layer_depth`, `warp.*` with
+    /// `aux_warp_field`).
     pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
         cfg.check()?;
         let f = cfg.fusion.feature_dim;
@@ -167,6 +169,12 @@ impl GaptDar {
             query_head: cfg
                 .query_residual
                 .then(|| PlainMlp::new(&[c2 + 3, r2, r2, 3], true, vb.pp("query_head")))
+                .transpose()?,
+            // [mesh-stream feature, query NOCS − observed NOCS there, ln(1 + observed density there), depth / 10 cm]
+            // → Δdepth before the bound
+            layer_head: cfg
+                .layer_depth
+                .then(|| PlainMlp::new(&[c2 + 5, r2, r2, 1], true, vb.pp("layer_head")))
                 .transpose()?,
             device: vb.device().clone(),
         })

@@ -73,7 +73,6 @@ fn try_main() -> Result<()> {
                 let run = track_video(&ds, v, tracker.as_mut(), &opts)?;
                 for (f, r) in run.frames.iter().zip(&run.records) {
                     acc += chamfer_directed(&f.prediction.mesh_points, &f.gt_mesh_points)?;
-                    comp += chamfer_directed(&f.gt_mesh_points, &f.prediction.mesh_points)?;
                     corr += r.d_corr;
                     frames += 1;
                     let observed = NearestNeighbors::new(&f.input.points)?;
@@ -85,8 +84,11 @@ fn try_main() -> Result<()> {
                     };
                     let gt_flat = flat(&f.gt_mesh_points);
                     let predicted_flat = NearestNeighbors::new(&flat(&f.prediction.mesh_points))?;
+                    // completeness = chamfer_directed(gt → predictions), its terms split by visibility
+                    let mut frame_comp = 0.0;
                     for (&g, &g_flat) in f.gt_mesh_points.iter().zip(&gt_flat) {
                         let d = predicted.nearest(g).1;
+                        frame_comp += d;
                         let part = if observed.nearest(g).1 <= VISIBLE_M {
                             &mut visible
                         } else {
@@ -96,6 +98,7 @@ fn try_main() -> Result<()> {
                         part.0 += d;
                         part.1 += 1;
                     }
+                    comp += frame_comp / f.gt_mesh_points.len() as f64;
                 }
             }
             anyhow::ensure!(frames > 0, "{}: no tracked frames", root.display());

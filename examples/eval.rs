@@ -347,7 +347,8 @@ fn evaluate(
         match run {
             Ok(run) => {
                 // Each video's own means: the cell's spread over videos (results.json "per_video").
-                let s = Report::new(run.records.clone()).summary;
+                let video = Report::new(run.records);
+                let s = &video.summary;
                 per_video.push(json!({
                     "video": run.video_id,
                     "frames": s.frames,
@@ -355,7 +356,7 @@ fn evaluate(
                     "D_chamf_cm": s.d_chamf_cm,
                     "D_nocs": s.d_nocs_cm,
                 }));
-                records.extend(run.records);
+                records.extend(video.records);
                 used += 1;
             }
             Err(e) => {

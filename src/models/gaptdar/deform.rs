@@ -4,6 +4,7 @@
 
 use candle_core::{DType, Device, Tensor};
 
+use super::blocks::PlainMlp;
 use super::planes::{planes_tensor, BatchPlanes};
 use super::voting::{vote_plane, VoteHeads};
 use super::{Deformation, Deformed, GaptDar, Projection};
@@ -29,6 +30,14 @@ const COVERAGE_OUTSIDE_M: f32 = 0.02;
 /// Bound (cm) of the layered-depth residual: about the spread of a hanging Shirt's layers along the plane normal
 /// (docs/gaptdar.md, "Layered depth").
 const LAYER_DEPTH_CM: f32 = 10.0;
+
+/// The layered depth (`layer_depth`): each query's read-out depth `depth_cm` (B, M, 1) plus a residual bounded by
+/// [`LAYER_DEPTH_CM`] from the `head` on its inputs `x` ([`GaptDar::layer_inputs`]): where the query's NOCS and the
+/// observed NOCS at its warped position disagree it lies on another layer than the visible one (docs/gaptdar.md,
+/// "Layered depth").
+fn layer_depth(head: &PlainMlp, x: &Tensor, depth_cm: Tensor) -> Result<Tensor> {
+    Ok((depth_cm + bounded(&head.forward(x)?, LAYER_DEPTH_CM)?)?)
+}
 
 /// `β·tanh(x/β)` element-wise: `x` near 0, never beyond ±β; `β = 0`: `x` itself (docs/gaptdar.md, "Bounded
 /// residual").
@@ -260,10 +269,10 @@ impl GaptDar {
         // (B, M, 2), normalised observed-plane coordinates
         let warped = self.tps.warp(&sm2, &theta)?;
         let (depth_map, depth_cm) = self.depth_map(&sw, &sw2, &warped, &fm)?;
-        let depth_cm = match self.layer_head {
-            Some(_) => {
+        let depth_cm = match &self.layer_head {
+            Some(head) => {
                 let x = self.layer_inputs(&sw2, point_nocs, queries, &warped, &fm, &depth_cm)?;
-                self.layer_depth(&x, depth_cm)?
+                layer_depth(head, &x, depth_cm)?
             }
             None => depth_cm,
         };
@@ -302,17 +311,6 @@ impl GaptDar {
             planes,
             aligned: aligned.clone(),
         })
-    }
-
-    /// With `layer_depth`, each query's read-out depth `depth_cm` (B, M, 1) plus a residual bounded by
-    /// [`LAYER_DEPTH_CM`] from the head on its inputs `x` ([`GaptDar::layer_inputs`]): where the query's NOCS and
-    /// the observed NOCS at its warped position disagree it lies on another layer than the visible one
-    /// (docs/gaptdar.md, "Layered depth"); else `depth_cm` unchanged.
-    fn layer_depth(&self, x: &Tensor, depth_cm: Tensor) -> Result<Tensor> {
-        let Some(head) = &self.layer_head else {
-            return Ok(depth_cm);
-        };
-        Ok((depth_cm + bounded(&head.forward(x)?, LAYER_DEPTH_CM)?)?)
     }
 
     /// The layered-depth head's input per query (B, M, C + 5): `[fm, query NOCS − observed NOCS at its warped

@@ -198,7 +198,11 @@ fn layer_depth_starts_at_the_map_and_is_bounded() {
     let x = net
         .layer_inputs(&sw2, &point_nocs, &queries, &warped, &fm, &depth)
         .unwrap();
-    let run = || net.layer_depth(&x, depth.clone()).unwrap();
+    let head = net
+        .layer_head
+        .as_ref()
+        .expect("layer_depth builds the head");
+    let run = || layer_depth(head, &x, depth.clone()).unwrap();
     // The last layer starts at zero: the map's depth alone.
     assert_eq!(max_abs_diff(&run(), &depth), 0.0);
     // The disagreement channels: one observed point with NOCS (0.2, 0.4, 0.6) and a query warped onto it with NOCS

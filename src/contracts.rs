@@ -30,7 +30,7 @@ pub struct Observation<'a> {
 
 /// Fails with a typed error on an empty or non-finite point set; `what` names the set in the message. (Every
 /// layer checks its point sets with this one function; `geom::knn` re-exports it.)
-pub fn check_points(points: &[[f32; 3]], what: &str) -> Result<()> {
+pub fn check_points<const K: usize>(points: &[[f32; K]], what: &str) -> Result<()> {
     if points.is_empty() {
         return Err(Error::invalid(format!("{what}: empty point set")));
     }

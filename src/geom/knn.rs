@@ -1,9 +1,10 @@
-//! Exact nearest-neighbour queries over 3D point sets (a thin layer over `kiddo`'s k-d tree).
+//! Exact nearest-neighbour queries over 3D and 2D point sets (a thin layer over `kiddo`'s k-d tree).
 
 use crate::{Error, Result};
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 
-/// A k-d tree over a fixed point set, answering exact nearest-neighbour queries.
+/// A k-d tree over a fixed point set of `K`-dimensional points (3 by default; [`PlaneNearestNeighbors`] is `K = 2`),
+/// answering exact nearest-neighbour queries.
 ///
 /// ```
 /// use gaptdar::geom::knn::NearestNeighbors;
@@ -12,16 +13,29 @@ use kiddo::{ImmutableKdTree, SquaredEuclidean};
 /// assert_eq!(i, 1);
 /// assert!((d - 0.02f64.sqrt()).abs() < 1e-6);
 /// ```
-pub struct NearestNeighbors {
-    tree: ImmutableKdTree<f32, 3>,
-    points: Vec<[f32; 3]>,
+pub struct NearestNeighbors<const K: usize = 3> {
+    tree: ImmutableKdTree<f32, K>,
+    points: Vec<[f32; K]>,
 }
 
 pub use crate::contracts::check_points;
 
-impl NearestNeighbors {
+/// [`NearestNeighbors`] for plane coordinates: a 3D tree over points with z = 0 spends a third of its levels on an
+/// axis that separates nothing, and GaPT-DAR's coverage fit queries one twice per iteration (docs/gaptdar.md,
+/// "Session 20").
+///
+/// ```
+/// use gaptdar::geom::knn::PlaneNearestNeighbors;
+/// let nn = PlaneNearestNeighbors::new(&[[0.0, 0.0], [1.0, 0.0]]).unwrap();
+/// let (i, d) = nn.nearest([0.9, 0.1]);
+/// assert_eq!(i, 1);
+/// assert!((d - 0.02f64.sqrt()).abs() < 1e-6);
+/// ```
+pub type PlaneNearestNeighbors = NearestNeighbors<2>;
+
+impl<const K: usize> NearestNeighbors<K> {
     /// Builds the tree; the points must be non-empty and finite.
-    pub fn new(points: &[[f32; 3]]) -> Result<Self> {
+    pub fn new(points: &[[f32; K]]) -> Result<Self> {
         check_points(points, "nearest-neighbour index")?;
         let tree = ImmutableKdTree::new_from_slice(points)
             .map_err(|e| Error::invalid(format!("cannot build k-d tree: {e:?}")))?;
@@ -33,7 +47,7 @@ impl NearestNeighbors {
 
     /// Index of the nearest point to `q` and the (unsquared, Euclidean) distance to it, computed in f64 from the
     /// coordinates so ties and rounding do not depend on the tree.
-    pub fn nearest(&self, q: [f32; 3]) -> (usize, f64) {
+    pub fn nearest(&self, q: [f32; K]) -> (usize, f64) {
         let r = self
             .tree
             .query(&q)
@@ -43,6 +57,13 @@ impl NearestNeighbors {
         (i, dist(self.points[i], q))
     }
 
+    /// The indexed points.
+    pub fn points(&self) -> &[[f32; K]] {
+        &self.points
+    }
+}
+
+impl NearestNeighbors<3> {
     /// The `k` nearest points to `q` (fewer when the set is smaller), nearest first, as (index, Euclidean distance
     /// in f64); ties are broken by index so the order does not depend on the tree.
     ///
@@ -70,11 +91,6 @@ impl NearestNeighbors {
         out.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
         out
     }
-
-    /// The indexed points.
-    pub fn points(&self) -> &[[f32; 3]] {
-        &self.points
-    }
 }
 
 /// For every query, the value carried by its nearest source point (nearest-neighbour propagation).
@@ -99,9 +115,9 @@ pub fn propagate(
     Ok(queries.iter().map(|&q| values[nn.nearest(q).0]).collect())
 }
 
-/// Euclidean distance in f64.
-pub fn dist(a: [f32; 3], b: [f32; 3]) -> f64 {
-    (0..3)
+/// Euclidean distance in f64 (3D points, or plane points).
+pub fn dist<const K: usize>(a: [f32; K], b: [f32; K]) -> f64 {
+    (0..K)
         .map(|k| {
             let d = f64::from(a[k]) - f64::from(b[k]);
             d * d

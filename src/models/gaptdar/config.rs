@@ -63,6 +63,12 @@ pub struct LossWeights {
     /// weight there, 10).
     #[serde(default = "warp_field_weight")]
     pub warp_field: f64,
+    /// L1 (cm) of the layered depth ([`Config::layer_depth`]) against each query's GT depth with the map's read-out
+    /// detached: it trains the layered-depth head alone, pulling a query 5 cm off as hard as one 0.5 cm off (the
+    /// log-L1 `L_c` pulls it a sixth as hard); not in the paper (docs/gaptdar.md, "Layered depth"). 0 (absent in
+    /// older `training.json`) = off.
+    #[serde(default)]
+    pub layer_depth_l1: f64,
 }
 
 fn warp_field_weight() -> f64 {
@@ -313,9 +319,9 @@ impl ModelConfig for Config {
 /// unbounded measured on the val split).
 const VOTE_RESIDUAL_BOUND: f32 = 0.1;
 
-/// Both presets' coverage-fit iterations (docs/gaptdar.md, "Coverage fit": 3, 5, 6 and 10 measured on the val
-/// split; D_chamf gains flatten after 5 while flattening D_corr slowly rises).
-const COVERAGE_ITERS: u32 = 5;
+/// Both presets' coverage-fit iterations (docs/gaptdar.md, "Coverage fit": 5 until session 20; 5–80 measured on a
+/// 16-video selection set, where 20 keeps ¾ of 80's D_chamf gain at 1.2× 5's tracking time, 80 at 2.2×).
+const COVERAGE_ITERS: u32 = 20;
 
 impl Config {
     /// The paper's sizes on GarmentTracking's released fusion stage.
@@ -440,6 +446,7 @@ impl LossWeights {
             depth_gradient: 1.0,
             chamfer: 0.0,
             warp_field: warp_field_weight(),
+            layer_depth_l1: 0.0,
         }
     }
 }

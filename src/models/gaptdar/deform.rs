@@ -9,7 +9,7 @@ use super::planes::{planes_tensor, BatchPlanes};
 use super::voting::{vote_plane, VoteHeads};
 use super::{Deformation, Deformed, GaptDar, Projection};
 use crate::contracts::PlaneView;
-use crate::geom::knn::NearestNeighbors;
+use crate::geom::knn::PlaneNearestNeighbors;
 use crate::geom::local_frame::{turn_matrices, LocalFrame};
 use crate::geom::plane::Plane;
 use crate::geom::prealign::PreAlignment;
@@ -37,6 +37,20 @@ const LAYER_DEPTH_CM: f32 = 10.0;
 /// "Layered depth").
 fn layer_depth(head: &PlainMlp, x: &Tensor, depth_cm: Tensor) -> Result<Tensor> {
     Ok((depth_cm + bounded(&head.forward(x)?, LAYER_DEPTH_CM)?)?)
+}
+
+/// The layered depth's own loss (`loss_weights.layer_depth_l1`): the mean L1 (cm) of `depth_cm` (B, M, 1; the
+/// map's read-out plus the residual) against `gt_cm`, the residual recomputed from the head's inputs `x` detached
+/// and the read-out detached, so that only the head's parameters learn from it (docs/gaptdar.md, "Layered depth").
+pub(super) fn layer_depth_l1(
+    head: &PlainMlp,
+    x: &Tensor,
+    depth_cm: &Tensor,
+    gt_cm: &Tensor,
+) -> Result<Tensor> {
+    let residual = bounded(&head.forward(&x.detach())?, LAYER_DEPTH_CM)?;
+    let map = (depth_cm - &residual)?.detach();
+    Ok(((map + residual)? - gt_cm)?.abs()?.mean_all()?)
 }
 
 /// `β·tanh(x/β)` element-wise: `x` near 0, never beyond ±β; `β = 0`: `x` itself (docs/gaptdar.md, "Bounded
@@ -214,6 +228,7 @@ impl GaptDar {
                 warped: None,
                 depth: None,
                 depth_map: None,
+                layer_inputs: None,
                 radius: vec![1.0; b],
                 planes,
                 aligned: aligned.clone(),
@@ -269,12 +284,12 @@ impl GaptDar {
         // (B, M, 2), normalised observed-plane coordinates
         let warped = self.tps.warp(&sm2, &theta)?;
         let (depth_map, depth_cm) = self.depth_map(&sw, &sw2, &warped, &fm)?;
-        let depth_cm = match &self.layer_head {
+        let (depth_cm, layer_inputs) = match &self.layer_head {
             Some(head) => {
                 let x = self.layer_inputs(&sw2, point_nocs, queries, &warped, &fm, &depth_cm)?;
-                layer_depth(head, &x, depth_cm)?
+                (layer_depth(head, &x, depth_cm)?, Some(x))
             }
-            None => depth_cm,
+            None => (depth_cm, None),
         };
         let (warped, depth_cm) = self.query_offsets(&fm, warped, depth_cm)?;
         let dn = 100.0;
@@ -307,6 +322,7 @@ impl GaptDar {
             warped: Some(ab),
             depth: Some(depth),
             depth_map: Some(depth_map),
+            layer_inputs,
             radius,
             planes,
             aligned: aligned.clone(),
@@ -435,7 +451,7 @@ impl GaptDar {
         }
         // The observed points do not move: one index per element for every round.
         let observed_nn = (0..b)
-            .map(|i| in_plane_index(&observed[i * n..(i + 1) * n]))
+            .map(|i| PlaneNearestNeighbors::new(&observed[i * n..(i + 1) * n]))
             .collect::<Result<Vec<_>>>()?;
         let mut theta = theta.detach().flatten_all()?.to_vec1::<f32>()?;
         for _ in 0..iters {
@@ -452,14 +468,12 @@ impl GaptDar {
             for i in 0..b {
                 let (w, obs) = (&warped[i * m..(i + 1) * m], &observed[i * n..(i + 1) * n]);
                 let mesh = &mesh[i * m..(i + 1) * m];
-                let (w_nn, obs_nn) = (in_plane_index(w)?, &observed_nn[i]);
-                let (mut from, mut to): (Vec<[f32; 2]>, Vec<[f32; 2]>) = obs
-                    .iter()
-                    .map(|o| (mesh[w_nn.nearest([o[0], o[1], 0.0]).0], *o))
-                    .unzip();
+                let (w_nn, obs_nn) = (PlaneNearestNeighbors::new(w)?, &observed_nn[i]);
+                let (mut from, mut to): (Vec<[f32; 2]>, Vec<[f32; 2]>) =
+                    obs.iter().map(|o| (mesh[w_nn.nearest(*o).0], *o)).unzip();
                 let outside = f64::from(COVERAGE_OUTSIDE_M / radius[i]);
                 for (k, q) in w.iter().enumerate() {
-                    let (j, d) = obs_nn.nearest([q[0], q[1], 0.0]);
+                    let (j, d) = obs_nn.nearest(*q);
                     if d > outside {
                         from.push(mesh[k]);
                         to.push(obs[j]);
@@ -573,11 +587,6 @@ pub(super) fn apply_fits(
         .flat_map(|i| fits[i].apply(&points[i * n..(i + 1) * n]))
         .collect();
     rows(&moved, b, dev)
-}
-
-/// A nearest-neighbour index over plane coordinates (as points of the z = 0 plane).
-fn in_plane_index(points: &[[f32; 2]]) -> Result<NearestNeighbors> {
-    NearestNeighbors::new(&points.iter().map(|p| [p[0], p[1], 0.0]).collect::<Vec<_>>())
 }
 
 #[cfg(test)]

@@ -181,6 +181,36 @@ fn votes_in_the_local_frame_turn_with_the_garment() {
 }
 
 #[test]
+fn layer_depth_l1_is_the_mean_l1_and_trains_the_head_alone() {
+    let vm = VarMap::new();
+    let mut cfg = Config::tiny();
+    cfg.layer_depth = true;
+    let dev = Device::Cpu;
+    let net = GaptDar::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
+    let head = net
+        .layer_head
+        .as_ref()
+        .expect("layer_depth builds the head");
+    let c = cfg.pointnet2d[1];
+    let x = candle_core::Var::randn(0f32, 1.0, (1, 4, c + 5), &dev).unwrap();
+    // depths 1, 2, −3, 0.5 against 0, 4, −4, −1 (cm): errors 1, −2, 1, 1.5, mean |·| = 5.5 / 4
+    let depth = candle_core::Var::new(&[[[1.0f32], [2.0], [-3.0], [0.5]]], &dev).unwrap();
+    let gt = Tensor::new(&[[[0.0f32], [4.0], [-4.0], [-1.0]]], &dev).unwrap();
+    let l = layer_depth_l1(head, x.as_tensor(), depth.as_tensor(), &gt).unwrap();
+    assert!((l.to_scalar::<f32>().unwrap() - 1.375).abs() < 1e-6);
+    let grads = l.backward().unwrap();
+    // Nothing reaches the map's read-out or the head's inputs (the mesh features and the map behind them).
+    assert!(grads.get(depth.as_tensor()).is_none(), "read-out detached");
+    assert!(grads.get(x.as_tensor()).is_none(), "inputs detached");
+    // The zero-initialised last layer: residual 0, tanh' = 1, so d/dbias = mean sign(error) = (1 − 1 + 1 + 1) / 4,
+    // the same pull however large each error.
+    let bias = vm.data().lock().unwrap()["layer_head.layers.2.bias"].clone();
+    let g = grads.get(bias.as_tensor()).expect("the head learns");
+    let g: Vec<f32> = g.flatten_all().unwrap().to_vec1().unwrap();
+    assert!((g[0] - 0.5).abs() < 1e-6, "{g:?}");
+}
+
+#[test]
 fn layer_depth_starts_at_the_map_and_is_bounded() {
     let vm = VarMap::new();
     let mut cfg = Config::tiny();

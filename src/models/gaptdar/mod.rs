@@ -47,6 +47,7 @@ pub use config::{
     MODEL_NAME,
 };
 use deform::apply_fits;
+use deform::layer_depth_l1;
 use planes::{plane_of, planes_tensor, BatchPlanes};
 use voting::{vote_losses, vote_targets, VoteHeads};
 
@@ -65,6 +66,8 @@ pub struct Deformed {
     pub depth: Option<Tensor>,
     /// (B, 1, H, W) the depth map (centimetres), for tps2d.
     pub depth_map: Option<Tensor>,
+    /// (B, M, C + 5) the layered-depth head's inputs, with `layer_depth` (`GaptDar::layer_inputs`).
+    pub layer_inputs: Option<Tensor>,
     /// Normalisation radius per batch element (metres): plane coordinates / radius ∈ [−1, 1]².
     pub radius: Vec<f32>,
     /// The planes used (observed, mesh).
@@ -330,6 +333,13 @@ impl GaptDar {
                 terms.push(("gd", s(&l_gd)?));
                 terms.push(("depth_c", s(&l_c)?));
                 terms.push(("depth_g", s(&l_g)?));
+                if let (Some(head), Some(x), true) =
+                    (&self.layer_head, &d.layer_inputs, w.layer_depth_l1 > 0.0)
+                {
+                    let l = layer_depth_l1(head, x, &(depth * 100.0)?, &(&gt_d * 100.0)?)?;
+                    total = (total + (&l * w.layer_depth_l1)?)?;
+                    terms.push(("layer_l1", s(&l)?));
+                }
                 // The direct3d head trains alongside on detached features (its own parameters only), so one
                 // checkpoint serves both arms of the deformation ablation (docs/gaptdar.md, "Ablations").
                 if self.cfg.training.aux_direct_head {

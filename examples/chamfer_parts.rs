@@ -17,7 +17,7 @@ mod common;
 use anyhow::{Context, Result};
 use clap::Parser;
 use gaptdar::data::Dataset;
-use gaptdar::geom::knn::NearestNeighbors;
+use gaptdar::geom::knn::{NearestNeighbors, PlaneNearestNeighbors};
 use gaptdar::geom::plane::Plane;
 use gaptdar::metrics::chamfer_directed;
 use gaptdar::models::load_tracker_with;
@@ -77,13 +77,14 @@ fn try_main() -> Result<()> {
                     frames += 1;
                     let observed = NearestNeighbors::new(&f.input.points)?;
                     let predicted = NearestNeighbors::new(&f.prediction.mesh_points)?;
-                    // (a, b, 0) in the GT garment's SVD plane
+                    // (a, b) in the GT garment's SVD plane
                     let plane = Plane::svd(&f.gt_mesh_points)?;
-                    let flat = |p: &[[f32; 3]]| -> Vec<[f32; 3]> {
-                        plane.project(p).iter().map(|q| [q[0], q[1], 0.0]).collect()
+                    let flat = |p: &[[f32; 3]]| -> Vec<[f32; 2]> {
+                        plane.project(p).iter().map(|q| [q[0], q[1]]).collect()
                     };
                     let gt_flat = flat(&f.gt_mesh_points);
-                    let predicted_flat = NearestNeighbors::new(&flat(&f.prediction.mesh_points))?;
+                    let predicted_flat =
+                        PlaneNearestNeighbors::new(&flat(&f.prediction.mesh_points))?;
                     // completeness = chamfer_directed(gt → predictions), its terms split by visibility
                     let mut frame_comp = 0.0;
                     for (&g, &g_flat) in f.gt_mesh_points.iter().zip(&gt_flat) {

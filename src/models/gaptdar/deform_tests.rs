@@ -16,6 +16,15 @@ fn model(svd_prior: bool, residual: bool, vm: &VarMap) -> GaptDar {
     GaptDar::new(&cfg, VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu)).unwrap()
 }
 
+/// A `tiny()` model with `edit` applied to its config, on fresh variables (returned to set or read them).
+fn tiny_with(edit: fn(&mut Config)) -> (VarMap, Config, GaptDar) {
+    let vm = VarMap::new();
+    let mut cfg = Config::tiny();
+    edit(&mut cfg);
+    let net = GaptDar::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    (vm, cfg, net)
+}
+
 fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
     (a - b)
         .unwrap()
@@ -182,11 +191,8 @@ fn votes_in_the_local_frame_turn_with_the_garment() {
 
 #[test]
 fn layer_depth_l1_is_the_mean_l1_and_trains_the_head_alone() {
-    let vm = VarMap::new();
-    let mut cfg = Config::tiny();
-    cfg.layer_depth = true;
+    let (vm, cfg, net) = tiny_with(|c| c.layer_depth = true);
     let dev = Device::Cpu;
-    let net = GaptDar::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
     let head = net
         .layer_head
         .as_ref()
@@ -212,10 +218,7 @@ fn layer_depth_l1_is_the_mean_l1_and_trains_the_head_alone() {
 
 #[test]
 fn layer_depth_starts_at_the_map_and_is_bounded() {
-    let vm = VarMap::new();
-    let mut cfg = Config::tiny();
-    cfg.layer_depth = true;
-    let net = GaptDar::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    let (vm, cfg, net) = tiny_with(|c| c.layer_depth = true);
     let dev = Device::Cpu;
     let (n, m) = (60, 40);
     let c = cfg.pointnet2d[1];
@@ -289,10 +292,7 @@ fn layer_depth_starts_at_the_map_and_is_bounded() {
 
 #[test]
 fn query_residual_starts_at_zero_and_is_bounded() {
-    let vm = VarMap::new();
-    let mut cfg = Config::tiny();
-    cfg.query_residual = true;
-    let net = GaptDar::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    let (vm, cfg, net) = tiny_with(|c| c.query_residual = true);
     let dev = Device::Cpu;
     let m = 40;
     let c = cfg.pointnet2d[1];

@@ -107,15 +107,15 @@ fn garmenttracking_shirt_is_the_tiny_preset() {
 
 #[test]
 fn gaptdar_shirt_meets_its_thresholds() {
-    // Measured: D_nocs 22.07 cm, D_corr 5.36 cm, D_chamf 1.140 cm over 11 frames, voted planes 6.8° from the GT
-    // planes on average (session 20: run G31 with 20 coverage-fit iterations; with session 19's 5: 22.07 / 5.58 /
-    // 1.180; run G30, its twin without `layer_depth`: 22.07 / 5.62 / 1.244; run G11: 22.99 / 6.24 / 1.21, 6.3°; the
-    // checkpoint before session 8: 31.65 / 19.57 / 5.09). +25 %, which keeps D_corr and D_chamf below
-    // nearest-neighbour propagation's 8.33 / 1.59.
+    // Measured: D_nocs 22.07 cm, D_corr 5.29 cm, D_chamf 1.132 cm over 11 frames, voted planes 6.8° from the GT
+    // planes on average (session 21: run G31 with 80 coverage-fit iterations; session 20's 20: 22.07 / 5.36 /
+    // 1.140; session 19's 5: 22.07 / 5.58 / 1.180; run G30, its twin without `layer_depth`: 22.07 / 5.62 / 1.244;
+    // run G11: 22.99 / 6.24 / 1.21, 6.3°; the checkpoint before session 8: 31.65 / 19.57 / 5.09). +25 %, which
+    // keeps D_corr and D_chamf below nearest-neighbour propagation's 8.33 / 1.59.
     check_category(
         "gaptdar-shirt",
         Category::Shirt,
-        [27.59, 6.70, 1.43],
+        [27.59, 6.61, 1.42],
         Some(8.5),
     );
 }
@@ -317,7 +317,7 @@ fn category_checkpoints_are_their_tiny_presets() {
         assert_eq!(gt, gaptdar::models::garmenttracking::Config::tiny(), "{c}");
         let gd: gaptdar::models::gaptdar::Config = r("gaptdar").config().unwrap();
         // Trained before session 19 turned `layer_depth` on in `tiny()` (docs/gaptdar.md, "Layered depth") and
-        // measured with the coverage fit's 5 iterations before session 20's 20: the preset otherwise; their retrain
+        // measured with the coverage fit's 5 iterations before session 20 (20, and 80 since session 21): the preset otherwise; their retrain
         // on the final recipe is issue 17's last step.
         let tiny = gaptdar::models::gaptdar::Config::tiny();
         let before_layer_depth = gaptdar::models::gaptdar::Config {

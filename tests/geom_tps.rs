@@ -344,3 +344,54 @@ fn the_affine_ridge_keeps_the_identity_across_a_collapsed_set() {
     let on = warp_rows(&tps, &[[0.5, 0.0]], &theta);
     assert!((on[0][0] - 0.5).abs() < 1e-2, "{on:?}");
 }
+
+#[test]
+fn design_warps_as_the_tps_and_fits_as_fit_theta_on_repeated_rows() {
+    let tps = Tps::new(5).unwrap();
+    let mut r = rng(43);
+    let pts: Vec<[f32; 2]> = rand_vec(&mut r, 2 * 300)
+        .chunks(2)
+        .map(|c| [1.1 * c[0] as f32, 1.1 * c[1] as f32])
+        .collect();
+    let theta: Vec<f32> = rand_vec(&mut r, 25 * 2)
+        .iter()
+        .map(|v| 0.1 * *v as f32)
+        .collect();
+    let design = tps.design(&pts).unwrap();
+    assert_eq!(design.len(), 300);
+    // the warp: the candle TPS in f64 against the design's product (both from the same f32 inputs)
+    let want = warp_rows(&tps, &pts, &theta);
+    let got = design.warp(&theta).unwrap();
+    let worst = got
+        .iter()
+        .zip(&want)
+        .map(|(a, b)| (a[0] - b[0]).abs().max((a[1] - b[1]).abs()))
+        .fold(0f32, f32::max);
+    assert!(worst < 1e-5, "design warp off by {worst}");
+    // the fit: pairs with repeated rows (as the coverage fit makes them) against fit_theta on the gathered points
+    let rows: Vec<usize> = (0..700)
+        .map(|j| (j * 37 + j / 3) % 300 / (1 + j % 2))
+        .collect();
+    let to: Vec<[f32; 2]> = rows
+        .iter()
+        .map(|&k| [pts[k][0] + 0.05 * (k % 7) as f32, pts[k][1] - 0.03])
+        .collect();
+    let from: Vec<[f32; 2]> = rows.iter().map(|&k| pts[k]).collect();
+    for ridge in [1e-3, 0.1, 10.0] {
+        let a = design.fit(&rows, &to, &theta, ridge).unwrap();
+        let b = tps.fit_theta(&from, &to, 1, &theta, ridge).unwrap();
+        let worst = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs() as f64 / (1.0 + y.abs() as f64))
+            .fold(0f64, f64::max);
+        // both solve the same f64 system; only the summation order and the final f32 rounding differ
+        assert!(worst < 1e-6, "ridge {ridge}: design fit off by {worst}");
+    }
+    // typed errors: a row out of range, fewer than 3 pairs, a prior of the wrong size, a zero ridge
+    assert!(design.fit(&[0, 1, 300], &to[..3], &theta, 0.1).is_err());
+    assert!(design.fit(&rows[..2], &to[..2], &theta, 0.1).is_err());
+    assert!(design.fit(&rows, &to, &theta[..48], 0.1).is_err());
+    assert!(design.fit(&rows, &to, &theta, 0.0).is_err());
+    assert!(design.warp(&theta[..10]).is_err());
+}

@@ -57,13 +57,6 @@ impl<const K: usize> NearestNeighbors<K> {
         (i, dist(self.points[i], q))
     }
 
-    /// The indexed points.
-    pub fn points(&self) -> &[[f32; K]] {
-        &self.points
-    }
-}
-
-impl NearestNeighbors<3> {
     /// The `k` nearest points to `q` (fewer when the set is smaller), nearest first, as (index, Euclidean distance
     /// in f64); ties are broken by index so the order does not depend on the tree.
     ///
@@ -73,7 +66,7 @@ impl NearestNeighbors<3> {
     /// let near: Vec<usize> = nn.nearest_k([0.9, 0.0, 0.0], 2).iter().map(|r| r.0).collect();
     /// assert_eq!(near, vec![1, 0]);
     /// ```
-    pub fn nearest_k(&self, q: [f32; 3], k: usize) -> Vec<(usize, f64)> {
+    pub fn nearest_k(&self, q: [f32; K], k: usize) -> Vec<(usize, f64)> {
         let Some(k) = std::num::NonZeroUsize::new(k.min(self.points.len())) else {
             return Vec::new();
         };
@@ -90,6 +83,11 @@ impl NearestNeighbors<3> {
             .collect();
         out.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
         out
+    }
+
+    /// The indexed points.
+    pub fn points(&self) -> &[[f32; K]] {
+        &self.points
     }
 }
 

@@ -234,23 +234,12 @@ impl Tps {
                 prior.len()
             )));
         }
-        let solve =
-            nalgebra::DMatrix::from_row_slice(g2 + 3, g2, &self.solve.to_vec2::<f64>()?.concat());
+        let solve = self.solve_matrix()?;
         let lambda = ridge * n as f64 / g2 as f64;
         let mut out = Vec::with_capacity(b * g2 * 2);
         for i in 0..b {
             let pts = &from[i * n..(i + 1) * n];
-            let mut phi = nalgebra::DMatrix::<f64>::zeros(n, g2 + 3);
-            for (r, p) in pts.iter().enumerate() {
-                let (x, y) = (f64::from(p[0]), f64::from(p[1]));
-                for (j, c) in self.control.iter().enumerate() {
-                    phi[(r, j)] = kernel((x - c[0]).powi(2) + (y - c[1]).powi(2));
-                }
-                phi[(r, g2)] = 1.0;
-                phi[(r, g2 + 1)] = x;
-                phi[(r, g2 + 2)] = y;
-            }
-            let a = phi * &solve; // (N, g²)
+            let a = self.displacement_map(pts, &solve); // (N, g²)
             let mut rhs = nalgebra::DMatrix::<f64>::zeros(n, 2);
             for (r, (p, q)) in pts.iter().zip(&to[i * n..(i + 1) * n]).enumerate() {
                 for k in 0..2 {
@@ -278,6 +267,48 @@ impl Tps {
         Ok(out)
     }
 
+    /// The warp's linear map at fixed `points` (one batch element), for fitting θ many times on the same points:
+    /// `warp(p_k, θ) = p_k + a_k θ` with `a_k` row `k` of `Φ(points) · L⁻¹[:, :g²]`. Built once, it makes each
+    /// further warp and fit of those points a product with a stored matrix instead of a new kernel evaluation.
+    pub fn design(&self, points: &[[f32; 2]]) -> Result<TpsDesign> {
+        let g2 = self.control.len();
+        let a = self.displacement_map(points, &self.solve_matrix()?); // (M, g²)
+        Ok(TpsDesign {
+            points: points.to_vec(),
+            controls: g2,
+            a: (0..points.len())
+                .flat_map(|r| (0..g2).map(move |c| (r, c)))
+                .map(|(r, c)| a[(r, c)])
+                .collect(),
+        })
+    }
+
+    /// `L⁻¹[:, :g²]` (g² + 3, g²) as an f64 matrix.
+    fn solve_matrix(&self) -> Result<DMatrix<f64>> {
+        let g2 = self.control.len();
+        Ok(DMatrix::from_row_slice(
+            g2 + 3,
+            g2,
+            &self.solve.to_vec2::<f64>()?.concat(),
+        ))
+    }
+
+    /// `Φ(points) · L⁻¹[:, :g²]` (N, g²): the warp's displacements at `points` as a linear map of θ (per axis).
+    fn displacement_map(&self, points: &[[f32; 2]], solve: &DMatrix<f64>) -> DMatrix<f64> {
+        let g2 = self.control.len();
+        let mut phi = DMatrix::<f64>::zeros(points.len(), g2 + 3);
+        for (r, p) in points.iter().enumerate() {
+            let (x, y) = (f64::from(p[0]), f64::from(p[1]));
+            for (j, c) in self.control.iter().enumerate() {
+                phi[(r, j)] = kernel((x - c[0]).powi(2) + (y - c[1]).powi(2));
+            }
+            phi[(r, g2)] = 1.0;
+            phi[(r, g2 + 1)] = x;
+            phi[(r, g2 + 2)] = y;
+        }
+        phi * solve
+    }
+
     /// Checks a fit's point sets (`b` elements of at least 3 finite rows each) and returns the rows per element.
     fn check_fit(&self, what: &str, from: &[[f32; 2]], to: &[[f32; 2]], b: usize) -> Result<usize> {
         if b == 0 || from.len() != to.len() || !from.len().is_multiple_of(b) || from.len() < 3 * b {
@@ -288,5 +319,124 @@ impl Tps {
             )));
         }
         Ok(from.len() / b)
+    }
+}
+
+/// [`Tps::design`]: the TPS warp of a fixed point set as a linear map of θ, `warp = points + A θ` (A: M × g²).
+#[derive(Debug, Clone)]
+pub struct TpsDesign {
+    points: Vec<[f32; 2]>,
+    /// `g²`
+    controls: usize,
+    /// (M, g²), row-major: a point's row is contiguous for the per-row sums of [`TpsDesign::fit`].
+    a: Vec<f64>,
+}
+
+impl TpsDesign {
+    /// The number of points `M`.
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    /// Whether the design holds no point.
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+
+    fn row(&self, k: usize) -> &[f64] {
+        &self.a[k * self.controls..(k + 1) * self.controls]
+    }
+
+    /// The warped points `p_k + a_k θ` (θ: g²·2 values, θ's layout), the values [`Tps::warp`] gives, in f64.
+    pub fn warp(&self, theta: &[f32]) -> Result<Vec<[f32; 2]>> {
+        let g2 = self.controls;
+        if theta.len() != g2 * 2 {
+            return Err(Error::invalid(format!(
+                "TPS design warp: θ of {} values for {g2} × 2",
+                theta.len()
+            )));
+        }
+        let theta: Vec<f64> = theta.iter().map(|&v| f64::from(v)).collect();
+        Ok(self
+            .points
+            .iter()
+            .enumerate()
+            .map(|(k, p)| {
+                let (mut dx, mut dy) = (0f64, 0f64);
+                for (a, t) in self.row(k).iter().zip(theta.chunks_exact(2)) {
+                    dx += a * t[0];
+                    dy += a * t[1];
+                }
+                [(f64::from(p[0]) + dx) as f32, (f64::from(p[1]) + dy) as f32]
+            })
+            .collect())
+    }
+
+    /// [`Tps::fit_theta`] for one element whose sources are design points: pair `j` maps point `rows[j]` onto
+    /// `to[j]`. A point paired several times adds its row with that multiplicity, so the normal equations cost
+    /// one pass over the distinct rows; the result equals `fit_theta` on the gathered points (to rounding).
+    pub fn fit(
+        &self,
+        rows: &[usize],
+        to: &[[f32; 2]],
+        prior: &[f32],
+        ridge: f64,
+    ) -> Result<Vec<f32>> {
+        let (m, g2) = (self.points.len(), self.controls);
+        if rows.len() != to.len() || rows.len() < 3 || rows.iter().any(|&k| k >= m) {
+            return Err(Error::invalid(format!(
+                "TPS design fit: {} rows (each < {m}) and {} targets (at least 3)",
+                rows.len(),
+                to.len()
+            )));
+        }
+        if prior.len() != g2 * 2 || !(ridge > 0.0 && ridge.is_finite()) {
+            return Err(Error::invalid(format!(
+                "TPS design fit: prior of {} values for {g2} × 2, ridge {ridge} (must be > 0)",
+                prior.len()
+            )));
+        }
+        // per design row: multiplicity and summed residual (target − source)
+        let mut count = vec![0f64; m];
+        let mut resid = vec![[0f64; 2]; m];
+        for (&k, q) in rows.iter().zip(to) {
+            count[k] += 1.0;
+            for c in 0..2 {
+                resid[k][c] += f64::from(q[c]) - f64::from(self.points[k][c]);
+            }
+        }
+        let lambda = ridge * rows.len() as f64 / g2 as f64;
+        // AᵀA (g², g²) row-major and Aᵀr (g², 2): one weighted rank-one update per distinct row
+        let mut ata = vec![0f64; g2 * g2];
+        let mut atr = vec![[0f64; 2]; g2];
+        for k in (0..m).filter(|&k| count[k] > 0.0) {
+            let row = self.row(k);
+            for ((&ai, out), r) in row.iter().zip(ata.chunks_exact_mut(g2)).zip(&mut atr) {
+                let wi = count[k] * ai;
+                for (acc, &aj) in out.iter_mut().zip(row) {
+                    *acc += wi * aj;
+                }
+                r[0] += ai * resid[k][0];
+                r[1] += ai * resid[k][1];
+            }
+        }
+        let lhs = DMatrix::from_fn(g2, g2, |i, j| {
+            ata[i * g2 + j] + if i == j { lambda } else { 0.0 }
+        });
+        let rhs = DMatrix::from_fn(g2, 2, |r, c| {
+            atr[r][c] + lambda * f64::from(prior[r * 2 + c])
+        });
+        let theta = lhs
+            .cholesky()
+            .ok_or_else(|| {
+                Error::invalid("TPS design fit: the regularised system is not positive definite")
+            })?
+            .solve(&rhs);
+        if theta.iter().any(|v| !v.is_finite()) {
+            return Err(Error::invalid("TPS design fit: non-finite displacements"));
+        }
+        Ok((0..g2)
+            .flat_map(|r| [theta[(r, 0)] as f32, theta[(r, 1)] as f32])
+            .collect())
     }
 }

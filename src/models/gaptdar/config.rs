@@ -77,7 +77,7 @@ fn warp_field_weight() -> f64 {
 
 /// How a GaPT-DAR checkpoint tracks (inference options; `config.json`'s `"inference"`): the fusion stage's
 /// decoding and the ablation switches of Table 2 and Fig. 4, which one checkpoint serves.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct InferenceOptions {
     /// How the point-NOCS logits are decoded.
     #[serde(flatten)]
@@ -93,6 +93,10 @@ pub struct InferenceOptions {
     /// (absent in older configs) = the regressed θ, as printed.
     #[serde(default)]
     pub coverage_iters: u32,
+    /// The ridge of each coverage-fit refit towards the current θ, weighted as `tps_fit_ridge` is: the smaller,
+    /// the further θ moves per iteration. Absent: `tps_fit_ridge` (at least 1e-3), as before it existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub coverage_ridge: Option<f32>,
 }
 
 fn voting() -> Projection {
@@ -115,6 +119,7 @@ impl Default for InferenceOptions {
             projection: voting(),
             deformation: tps2d(),
             coverage_iters: 0,
+            coverage_ridge: None,
         }
     }
 }
@@ -319,9 +324,9 @@ impl ModelConfig for Config {
 /// unbounded measured on the val split).
 const VOTE_RESIDUAL_BOUND: f32 = 0.1;
 
-/// Both presets' coverage-fit iterations (docs/gaptdar.md, "Coverage fit": 5 until session 20; 5–80 measured on a
-/// 16-video selection set, where 20 keeps ¾ of 80's D_chamf gain at 1.2× 5's tracking time, 80 at 2.2×).
-const COVERAGE_ITERS: u32 = 20;
+/// Both presets' coverage-fit iterations (docs/gaptdar.md, "Coverage fit": 5 until session 20, 20 in session 20; 80
+/// since session 21 made an iteration 2.5× cheaper, chosen on the 16-video selection set, "Session 21").
+const COVERAGE_ITERS: u32 = 80;
 
 impl Config {
     /// The paper's sizes on GarmentTracking's released fusion stage.
@@ -350,6 +355,7 @@ impl Config {
             depth_channels: 64,
             inference: InferenceOptions {
                 coverage_iters: COVERAGE_ITERS,
+                coverage_ridge: None,
                 ..InferenceOptions::default()
             },
             training: TrainingSettings::paper(),
@@ -384,6 +390,7 @@ impl Config {
             inference: InferenceOptions {
                 decoding: NocsDecoding::tracking(),
                 coverage_iters: COVERAGE_ITERS,
+                coverage_ridge: None,
                 ..InferenceOptions::default()
             },
             training: TrainingSettings::tiny(),
@@ -412,6 +419,13 @@ impl Config {
                 "tps_fit_ridge {} must be finite and ≥ 0",
                 self.tps_fit_ridge
             ));
+        }
+        if let Some(r) = self.inference.coverage_ridge {
+            if !(r > 0.0 && r.is_finite()) {
+                return bad(format!(
+                    "inference coverage_ridge {r} must be finite and > 0"
+                ));
+            }
         }
         if !(self.vote_residual_bound >= 0.0 && self.vote_residual_bound.is_finite()) {
             return bad(format!(

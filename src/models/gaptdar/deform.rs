@@ -5,6 +5,7 @@
 use candle_core::{DType, Device, Tensor};
 
 use super::blocks::PlainMlp;
+use super::coverage::CoveragePairs;
 use super::planes::{planes_tensor, BatchPlanes};
 use super::voting::{vote_plane, VoteHeads};
 use super::{Deformation, Deformed, GaptDar, Projection};
@@ -430,9 +431,11 @@ impl GaptDar {
     /// (`sw2`, normalised observed-plane coordinates) is paired with the query whose warp is nearest to it, and
     /// every query warped farther than [`COVERAGE_OUTSIDE_M`] from all observed points with its nearest observed
     /// point; θ is refitted per element to map those queries' mesh-plane positions (`sm2`) onto their partners,
-    /// pulled towards the current θ by the start's ridge. The regressed warp leaves parts of the observed footprint
-    /// without a query and puts others outside it (D_chamf's two directions); the smooth TPS carries the
-    /// occluded queries along. `radius` converts metres to each element's normalised coordinates.
+    /// pulled towards the current θ by the start's ridge (or `coverage_ridge`). The regressed warp leaves parts of
+    /// the observed footprint without a query and puts others outside it (D_chamf's two directions); the smooth TPS
+    /// carries the occluded queries along. `radius` converts metres to each element's normalised coordinates. The warp is
+    /// linear in θ at fixed points (`Tps::design`, once per frame) and the pairing remembers its searches
+    /// ([`CoveragePairs`]; docs/gaptdar.md, "Session 21").
     fn coverage_fit(
         &self,
         sw2: &Tensor,
@@ -444,7 +447,10 @@ impl GaptDar {
         let (b, n, _) = sw2.dims3()?;
         let m = sm2.dim(1)?;
         let g2 = self.cfg.tps_grid * self.cfg.tps_grid;
-        let ridge = f64::from(self.cfg.tps_fit_ridge).max(1e-3);
+        let ridge = match self.cfg.inference.coverage_ridge {
+            Some(r) => f64::from(r),
+            None => f64::from(self.cfg.tps_fit_ridge).max(1e-3),
+        };
         let (observed, mesh) = (to_rows2(sw2)?, to_rows2(sm2)?);
         if observed.iter().flatten().any(|v| !v.is_finite()) {
             return Ok(theta);
@@ -453,34 +459,30 @@ impl GaptDar {
         let observed_nn = (0..b)
             .map(|i| PlaneNearestNeighbors::new(&observed[i * n..(i + 1) * n]))
             .collect::<Result<Vec<_>>>()?;
+        // The mesh-plane positions do not move either: θ enters their warp linearly through one design per element.
+        let designs = (0..b)
+            .map(|i| self.tps.design(&mesh[i * m..(i + 1) * m]))
+            .collect::<Result<Vec<_>>>()?;
+        // What earlier iterations found, so that most points need no search (exact: `coverage`).
+        let mut pairing: Vec<CoveragePairs> = (0..b).map(|_| CoveragePairs::new(n, m)).collect();
         let mut theta = theta.detach().flatten_all()?.to_vec1::<f32>()?;
-        for _ in 0..iters {
-            let warped = to_rows2(
-                &self
-                    .tps
-                    .warp(sm2, &Tensor::from_slice(&theta, (b, g2, 2), &self.device)?)?,
-            )?;
-            // A non-finite warp (non-finite input) is left as it is: the frame's prediction reports it.
-            if warped.iter().flatten().any(|v| !v.is_finite()) {
-                break;
-            }
+        'rounds: for _ in 0..iters {
             let mut next = Vec::with_capacity(theta.len());
-            for i in 0..b {
-                let (w, obs) = (&warped[i * m..(i + 1) * m], &observed[i * n..(i + 1) * n]);
-                let mesh = &mesh[i * m..(i + 1) * m];
-                let (w_nn, obs_nn) = (PlaneNearestNeighbors::new(w)?, &observed_nn[i]);
-                let (mut from, mut to): (Vec<[f32; 2]>, Vec<[f32; 2]>) =
-                    obs.iter().map(|o| (mesh[w_nn.nearest(*o).0], *o)).unzip();
-                let outside = f64::from(COVERAGE_OUTSIDE_M / radius[i]);
-                for (k, q) in w.iter().enumerate() {
-                    let (j, d) = obs_nn.nearest(*q);
-                    if d > outside {
-                        from.push(mesh[k]);
-                        to.push(obs[j]);
-                    }
-                }
+            for (i, design) in designs.iter().enumerate() {
                 let prior = &theta[i * g2 * 2..(i + 1) * g2 * 2];
-                next.extend(self.tps.fit_theta(&from, &to, 1, prior, ridge)?);
+                let w = design.warp(prior)?;
+                // A non-finite warp (non-finite input) is left as it is: the frame's prediction reports it.
+                if w.iter().flatten().any(|v| !v.is_finite()) {
+                    break 'rounds;
+                }
+                let outside = f64::from(COVERAGE_OUTSIDE_M / radius[i]);
+                let (rows, to) = pairing[i].pairs(
+                    &w,
+                    &observed[i * n..(i + 1) * n],
+                    &observed_nn[i],
+                    outside,
+                )?;
+                next.extend(design.fit(&rows, &to, prior, ridge)?);
             }
             theta = next;
         }

@@ -14,13 +14,15 @@
 //!   (eq. 6); output `q + a·e₁ + b·e₂ + d·u` per query (the "mesh Task").
 //!
 //! The parts: [`config`] (architecture, inference options, training settings, presets), [`blocks`] (the learned
-//! blocks), [`planes`] and [`voting`] (§4.2 on tensors), [`deform`] (§4.2–4.4 of a forward pass). The ground-truth planes the voting heads learn from are training targets, built by
+//! blocks), [`planes`] and [`voting`] (§4.2 on tensors), [`deform`] (§4.2–4.4 of a forward pass), [`coverage`] (the
+//! coverage fit's pairing). The ground-truth planes the voting heads learn from are training targets, built by
 //! `train::targets` into [`PairBatch::gt_planes`], never here.
 //!
 //! Decisions where the paper is silent are in `docs/gaptdar.md`; each has a one-line comment here.
 
 pub mod blocks;
 pub mod config;
+pub mod coverage;
 pub mod deform;
 pub mod planes;
 pub mod voting;
@@ -207,10 +209,12 @@ impl GaptDar {
 
     /// Replaces the inference options (the weights do not depend on them).
     pub fn set_inference(&mut self, inference: InferenceOptions) -> Result<()> {
-        inference
-            .decoding
-            .check(MODEL_NAME, self.cfg.fusion.nocs_bins)?;
-        self.cfg.inference = inference;
+        let cfg = Config {
+            inference,
+            ..self.cfg.clone()
+        };
+        cfg.check()?;
+        self.cfg = cfg;
         Ok(())
     }
 

@@ -533,3 +533,28 @@ fn deform_on_features_lets_the_deformation_loss_reach_the_fused_features() {
         }
     }
 }
+
+#[test]
+fn coverage_ridge_is_checked_where_inference_options_are_set() {
+    let (_vm, cfg, mut net) = tiny_with(|_| {});
+    // absent: the start's ridge, as before the option existed; it round-trips through config.json as absent
+    assert_eq!(cfg.inference.coverage_ridge, None);
+    let json = serde_json::to_value(cfg.inference).unwrap();
+    assert!(json.get("coverage_ridge").is_none(), "{json}");
+    for bad in [0.0, -0.1, f32::NAN, f32::INFINITY] {
+        let opts = crate::models::gaptdar::InferenceOptions {
+            coverage_ridge: Some(bad),
+            ..cfg.inference
+        };
+        let err = net.set_inference(opts).unwrap_err().to_string();
+        assert!(err.contains("coverage_ridge"), "{bad}: {err}");
+    }
+    // a bad option leaves the model as it was; a good one is taken
+    assert_eq!(net.config().inference.coverage_ridge, None);
+    let good = crate::models::gaptdar::InferenceOptions {
+        coverage_ridge: Some(0.05),
+        ..cfg.inference
+    };
+    net.set_inference(good).unwrap();
+    assert_eq!(net.config().inference.coverage_ridge, Some(0.05));
+}

@@ -325,7 +325,7 @@ impl ModelConfig for Config {
 const VOTE_RESIDUAL_BOUND: f32 = 0.1;
 
 /// Both presets' coverage-fit iterations (docs/gaptdar.md, "Coverage fit": 5 until session 20, 20 in session 20; 80
-/// since session 21 made an iteration 2.5× cheaper, chosen on the 16-video selection set, "Session 21").
+/// since session 21 made an iteration 2.4× cheaper, chosen on the 16-video selection set, "Session 21").
 const COVERAGE_ITERS: u32 = 80;
 
 impl Config {

@@ -355,7 +355,6 @@ impl Config {
             depth_channels: 64,
             inference: InferenceOptions {
                 coverage_iters: COVERAGE_ITERS,
-                coverage_ridge: None,
                 ..InferenceOptions::default()
             },
             training: TrainingSettings::paper(),
@@ -390,7 +389,6 @@ impl Config {
             inference: InferenceOptions {
                 decoding: NocsDecoding::tracking(),
                 coverage_iters: COVERAGE_ITERS,
-                coverage_ridge: None,
                 ..InferenceOptions::default()
             },
             training: TrainingSettings::tiny(),

@@ -44,6 +44,8 @@ pub struct Tps {
     control: Vec<[f64; 2]>,
     /// (g² + 3, g²): the first g² columns of `L⁻¹` (the right-hand side is `[targets; 0]`).
     solve: Tensor,
+    /// The same columns in f64 for the least-squares fits.
+    solve_f64: DMatrix<f64>,
     /// (g², 2) control points as a tensor.
     control_t: Tensor,
 }
@@ -86,6 +88,7 @@ impl Tps {
             .flat_map(|r| (0..n).map(move |c| (r, c)))
             .map(|(r, c)| inv[(r, c)])
             .collect();
+        let solve_f64 = DMatrix::from_row_slice(n + 3, n, &cols);
         let solve = Tensor::from_vec(cols, (n + 3, n), &Device::Cpu)?;
         let control_t = Tensor::from_vec(
             control.iter().flatten().copied().collect::<Vec<f64>>(),
@@ -96,6 +99,7 @@ impl Tps {
             grid,
             control,
             solve,
+            solve_f64,
             control_t,
         })
     }
@@ -234,12 +238,11 @@ impl Tps {
                 prior.len()
             )));
         }
-        let solve = self.solve_matrix()?;
         let lambda = ridge * n as f64 / g2 as f64;
         let mut out = Vec::with_capacity(b * g2 * 2);
         for i in 0..b {
             let pts = &from[i * n..(i + 1) * n];
-            let a = self.displacement_map(pts, &solve); // (N, g²)
+            let a = self.displacement_map(pts); // (N, g²)
             let mut rhs = nalgebra::DMatrix::<f64>::zeros(n, 2);
             for (r, (p, q)) in pts.iter().zip(&to[i * n..(i + 1) * n]).enumerate() {
                 for k in 0..2 {
@@ -250,19 +253,7 @@ impl Tps {
                 nalgebra::DMatrix::from_fn(g2, 2, |r, k| f64::from(prior[(i * g2 + r) * 2 + k]));
             let lhs = a.transpose() * &a + nalgebra::DMatrix::<f64>::identity(g2, g2) * lambda;
             let rhs = a.transpose() * rhs + theta0 * lambda;
-            let theta = lhs
-                .cholesky()
-                .ok_or_else(|| {
-                    Error::invalid("TPS fit: the regularised system is not positive definite")
-                })?
-                .solve(&rhs);
-            if theta.iter().any(|v| !v.is_finite()) {
-                return Err(Error::invalid("TPS fit: non-finite displacements"));
-            }
-            for r in 0..g2 {
-                out.push(theta[(r, 0)] as f32);
-                out.push(theta[(r, 1)] as f32);
-            }
+            out.extend(solve_regularised(lhs, &rhs, "TPS fit")?);
         }
         Ok(out)
     }
@@ -272,29 +263,17 @@ impl Tps {
     /// further warp and fit of those points a product with a stored matrix instead of a new kernel evaluation.
     pub fn design(&self, points: &[[f32; 2]]) -> Result<TpsDesign> {
         let g2 = self.control.len();
-        let a = self.displacement_map(points, &self.solve_matrix()?); // (M, g²)
+        let a = self.displacement_map(points); // (M, g²)
         Ok(TpsDesign {
             points: points.to_vec(),
             controls: g2,
-            a: (0..points.len())
-                .flat_map(|r| (0..g2).map(move |c| (r, c)))
-                .map(|(r, c)| a[(r, c)])
-                .collect(),
+            // column-major storage of Aᵀ is A row-major
+            a: a.transpose().as_slice().to_vec(),
         })
     }
 
-    /// `L⁻¹[:, :g²]` (g² + 3, g²) as an f64 matrix.
-    fn solve_matrix(&self) -> Result<DMatrix<f64>> {
-        let g2 = self.control.len();
-        Ok(DMatrix::from_row_slice(
-            g2 + 3,
-            g2,
-            &self.solve.to_vec2::<f64>()?.concat(),
-        ))
-    }
-
     /// `Φ(points) · L⁻¹[:, :g²]` (N, g²): the warp's displacements at `points` as a linear map of θ (per axis).
-    fn displacement_map(&self, points: &[[f32; 2]], solve: &DMatrix<f64>) -> DMatrix<f64> {
+    fn displacement_map(&self, points: &[[f32; 2]]) -> DMatrix<f64> {
         let g2 = self.control.len();
         let mut phi = DMatrix::<f64>::zeros(points.len(), g2 + 3);
         for (r, p) in points.iter().enumerate() {
@@ -306,7 +285,7 @@ impl Tps {
             phi[(r, g2 + 1)] = x;
             phi[(r, g2 + 2)] = y;
         }
-        phi * solve
+        phi * &self.solve_f64
     }
 
     /// Checks a fit's point sets (`b` elements of at least 3 finite rows each) and returns the rows per element.
@@ -426,17 +405,25 @@ impl TpsDesign {
         let rhs = DMatrix::from_fn(g2, 2, |r, c| {
             atr[r][c] + lambda * f64::from(prior[r * 2 + c])
         });
-        let theta = lhs
-            .cholesky()
-            .ok_or_else(|| {
-                Error::invalid("TPS design fit: the regularised system is not positive definite")
-            })?
-            .solve(&rhs);
-        if theta.iter().any(|v| !v.is_finite()) {
-            return Err(Error::invalid("TPS design fit: non-finite displacements"));
-        }
-        Ok((0..g2)
-            .flat_map(|r| [theta[(r, 0)] as f32, theta[(r, 1)] as f32])
-            .collect())
+        solve_regularised(lhs, &rhs, "TPS design fit")
     }
+}
+
+/// The regularised normal equations `lhs θ = rhs` (g² × g², g² × 2) of both fits, solved by Cholesky, as θ's
+/// layout in f32; `what` names the fit in the typed errors.
+fn solve_regularised(lhs: DMatrix<f64>, rhs: &DMatrix<f64>, what: &str) -> Result<Vec<f32>> {
+    let theta = lhs
+        .cholesky()
+        .ok_or_else(|| {
+            Error::invalid(format!(
+                "{what}: the regularised system is not positive definite"
+            ))
+        })?
+        .solve(rhs);
+    if theta.iter().any(|v| !v.is_finite()) {
+        return Err(Error::invalid(format!("{what}: non-finite displacements")));
+    }
+    Ok((0..theta.nrows())
+        .flat_map(|r| [theta[(r, 0)] as f32, theta[(r, 1)] as f32])
+        .collect())
 }

@@ -49,7 +49,7 @@ struct Args {
     /// Frames per row of the table.
     #[arg(long, default_value_t = 100)]
     window: usize,
-    /// Run GarmentNets' surface reconstruction every frame (≈ 1 s a frame on 2 cores).
+    /// Run GarmentNets' surface reconstruction every frame (≈ 0.1 s a frame on 2 cores at `tiny()`).
     #[arg(long)]
     surface: bool,
     /// Where the generated video is kept.

@@ -63,7 +63,7 @@ struct Args {
     exact_gt: bool,
     #[arg(long, default_value = "out/track")]
     out: PathBuf,
-    /// Skip GarmentNets' surface reconstruction (marching cubes each frame, ≈ 1 s on 2 cores).
+    /// Skip GarmentNets' surface reconstruction (64³ decode and marching cubes each frame, ≈ 0.1 s on 2 cores).
     #[arg(long)]
     no_surface: bool,
     /// Run on the CPU even when built with CUDA.

@@ -297,3 +297,71 @@ fn canonical_yaw_makes_the_estimate_independent_of_the_garments_yaw() {
         assert!(err < 1e-4, "angle {angle}: positions differ by {err} m");
     }
 }
+
+#[test]
+fn the_decoded_field_is_the_winding_number_decoder_on_the_grid() {
+    let cfg = test_config();
+    let (m, vm) = model(&cfg);
+    // trained-looking BatchNorm statistics, so that folding them into the maps is exercised
+    {
+        use rand::{Rng, SeedableRng};
+        let mut r = rand::rngs::StdRng::seed_from_u64(3);
+        let data = vm.data().lock().unwrap();
+        let mut named: Vec<_> = data.iter().collect();
+        named.sort_by(|a, b| a.0.cmp(b.0)); // the map's order is not seeded
+        for (name, var) in named {
+            if !name.contains(".bn.") {
+                continue;
+            }
+            let (lo, hi) = if name.ends_with("running_var") {
+                (0.2f32, 3.0)
+            } else {
+                (-1.0, 1.0)
+            };
+            let v: Vec<f32> = (0..var.elem_count())
+                .map(|_| r.random_range(lo..hi))
+                .collect();
+            var.set(&candle_core::Tensor::from_vec(v, var.shape(), var.device()).unwrap())
+                .unwrap();
+        }
+    }
+    let frame = fixture().read_frame(0).unwrap();
+    let n = cfg.num_points;
+    let pos: Vec<[f32; 3]> = frame.points.iter().take(n).copied().collect();
+    let rgb = vec![[0.5f32; 3]; pos.len()];
+    let c = m.canonical(&pos, &rgb, 1, false).unwrap();
+    let nocs =
+        gaptdar::nn::bins::to_rows(&gaptdar::nn::bins::decode_bins(&c.logits).unwrap()).unwrap();
+    let confidence = gaptdar::models::garmentnets::bin_confidence(&c.logits).unwrap();
+    let volume = m.feature_volume(&c, &nocs, &confidence, false).unwrap();
+    let field = m.decode_field(&volume).unwrap();
+    let r = cfg.inference.surface_resolution;
+    let step = 1.0 / (r - 1) as f32;
+    let grid: Vec<[f32; 3]> = (0..r * r * r)
+        .map(|i| [i / (r * r), (i / r) % r, i % r].map(|v| v as f32 * step))
+        .collect();
+    let want = m
+        .winding_number(&volume, &grid, false)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    assert_eq!(field.len(), want.len());
+    let scale = want.iter().fold(0f32, |a, v| a.max(v.abs()));
+    let spread =
+        want.iter().fold(f32::MAX, |a, v| a.min(*v)) - want.iter().fold(f32::MIN, |a, v| a.max(*v));
+    assert!(
+        scale > 0.05 && spread.abs() > 1e-3,
+        "a degenerate field: {scale} {spread}"
+    );
+    for (i, (a, b)) in field.iter().zip(&want).enumerate() {
+        assert!(
+            (a - b).abs() <= 1e-5 * scale.max(1.0),
+            "grid point {i}: {a} vs {b}"
+        );
+    }
+    // a batch of two volumes is refused (the surface is one frame's)
+    let two = candle_core::Tensor::cat(&[&volume, &volume], 0).unwrap();
+    assert!(m.decode_field(&two).is_err());
+}

@@ -437,3 +437,57 @@ fn trilinear_sampling_matches_naive_is_exact_on_linear_fields_and_fd() {
     );
     assert!(e < 1e-6, "trilinear fd {e}");
 }
+
+#[test]
+fn host_trilinear_rows_match_naive_sampling_and_the_tensor_op() {
+    let mut r = rng(21);
+    // a size-1 axis included: both corners on it are 0
+    for (b, c, d, h, w) in [(2, 5, 4, 3, 6), (1, 2, 1, 4, 3)] {
+        let vol = rand_t(&mut r, &[b, c, d, h, w], DType::F32);
+        let m = 300;
+        // out-of-range queries (border clamp) and exact corners
+        let mut q: Vec<[f32; 3]> = (0..b * m)
+            .map(|_| [0; 3].map(|_: i32| r.random_range(-1.3f32..1.3)))
+            .collect();
+        q[0] = [-1.0, -1.0, -1.0];
+        q[1] = [1.0, 1.0, 1.0];
+        let rows = vol.permute((0, 2, 3, 4, 1)).unwrap().flatten_all().unwrap();
+        let rows = rows.to_vec1::<f32>().unwrap();
+        let host = trilinear_sample_rows(&rows, [b, d, h, w, c], &q).unwrap();
+        let flatq: Vec<f32> = q.iter().flatten().copied().collect();
+        let grid = Tensor::from_vec(flatq, (b, m, 3), &Device::Cpu).unwrap();
+        let op = trilinear_sample(&vol, &grid)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let vv: Vec<f64> = vol
+            .to_dtype(DType::F64)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let per = c * d * h * w;
+        for (i, qi) in q.iter().enumerate() {
+            let bi = i / m;
+            let want = naive_sample(
+                &vv[bi * per..(bi + 1) * per],
+                (c, d, h, w),
+                qi.map(f64::from),
+            );
+            for ch in 0..c {
+                let got = host[i * c + ch];
+                assert!((f64::from(got) - want[ch]).abs() < 1e-5, "query {i}");
+                assert!(
+                    (got - op[i * c + ch]).abs() < 1e-6,
+                    "query {i} against the op"
+                );
+            }
+        }
+    }
+    // the wrong number of values, and a non-finite query, are typed errors
+    assert!(trilinear_sample_rows(&[0.0; 7], [1, 2, 2, 2, 1], &[[0.0; 3]]).is_err());
+    assert!(trilinear_sample_rows(&[0.0; 8], [1, 2, 2, 2, 1], &[[f32::NAN, 0.0, 0.0]]).is_err());
+}

@@ -8,7 +8,7 @@ use candle_nn::{VarBuilder, VarMap};
 use gaptdar::nn::attention::*;
 use gaptdar::nn::point::*;
 use nn_common::*;
-use rand::Rng;
+use rand::{Rng, SeedableRng};
 
 fn pts(seed: u64, n: usize) -> Vec<[f32; 3]> {
     let mut r = rng(seed);
@@ -547,4 +547,81 @@ fn chamfer_distance_matches_the_metric_and_finite_differences() {
     assert!(worst < 1e-4, "chamfer gradient rel. error {worst}");
     // Shapes are checked.
     assert!(chamfer_distance(&t(vec![&a0]), &t(vec![&b0, &b1])).is_err());
+}
+
+/// Sets every BatchNorm's running statistics and affine parameters of `vm` to values far from their defaults.
+fn perturb_batch_norms(vm: &VarMap, seed: u64) {
+    let mut r = rand::rngs::StdRng::seed_from_u64(seed);
+    let data = vm.data().lock().unwrap();
+    let mut named: Vec<_> = data.iter().collect();
+    named.sort_by(|a, b| a.0.cmp(b.0)); // the map's order is not seeded
+    for (name, var) in named {
+        let (lo, hi) = if name.ends_with("running_var") {
+            (0.2f32, 3.0)
+        } else if name.contains(".bn.") {
+            (-1.5, 1.5)
+        } else {
+            continue;
+        };
+        let n = var.elem_count();
+        let v: Vec<f32> = (0..n).map(|_| r.random_range(lo..hi)).collect();
+        var.set(&Tensor::from_vec(v, var.shape(), var.device()).unwrap())
+            .unwrap();
+    }
+}
+
+#[test]
+fn folded_mlp_is_the_inference_mlp_for_both_orders() {
+    let dev = Device::Cpu;
+    let mut r = rand::rngs::StdRng::seed_from_u64(5);
+    let x: Vec<f32> = (0..40 * 6).map(|_| r.random_range(-2.0f32..2.0)).collect();
+    let x = Tensor::from_vec(x, (40, 6), &dev).unwrap();
+    for order in [MlpOrder::BnRelu, MlpOrder::ReluBn] {
+        for plain_last in [true, false] {
+            let vm = VarMap::new();
+            let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+            let mlp = SharedMlp::new(&[6, 16, 8, 3], order, plain_last, vb).unwrap();
+            perturb_batch_norms(&vm, 9);
+            let want = mlp.forward_t(&x, false).unwrap();
+            let folded = mlp.folded().unwrap();
+            // a last ReluBn BatchNorm stands alone as a diagonal map
+            let maps = 3 + usize::from(order == MlpOrder::ReluBn && !plain_last);
+            assert_eq!(folded.len(), maps);
+            let got = folded.forward(&x).unwrap();
+            let (g, w) = (flat(&got), flat(&want));
+            let gap = g
+                .iter()
+                .zip(&w)
+                .fold(0f64, |m, (a, b)| m.max((a - b).abs()));
+            let scale = w.iter().fold(0f64, |m, v| m.max(v.abs()));
+            assert!(scale > 0.1, "{order:?}: a degenerate output {scale}");
+            assert!(
+                gap < 1e-5 * scale.max(1.0),
+                "{order:?} plain_last {plain_last}: {gap}"
+            );
+            // the first map's affine part, then the rest, is the whole
+            let split = folded
+                .forward_after_affine(0, &folded.affine(0, &x).unwrap())
+                .unwrap();
+            let same = (split - &got).unwrap().abs().unwrap().max_all().unwrap();
+            assert_eq!(same.to_scalar::<f32>().unwrap(), 0.0);
+            // and on host rows, in blocks (40 rows: one partial block)
+            let mut pre = folded
+                .affine(0, &x)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            let rows = folded.forward_rows_after_affine(0, &mut pre).unwrap();
+            assert_eq!(rows.len(), g.len());
+            for (a, b) in rows.iter().zip(&g) {
+                assert!(
+                    (f64::from(*a) - b).abs() < 1e-5 * scale.max(1.0),
+                    "host rows {a} vs {b}"
+                );
+            }
+            assert!(folded.forward_rows_after_affine(0, &mut pre[..7]).is_err());
+        }
+    }
 }

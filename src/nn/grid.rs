@@ -300,9 +300,75 @@ pub fn sample_at_nocs(
 ) -> Result<Tensor> {
     let b = volume.dim(0)?;
     let m = queries.len() / b.max(1);
-    let grid: Vec<f32> = queries
+    let grid: Vec<f32> = nocs_grid(queries, released_axes)
+        .into_iter()
+        .flatten()
+        .collect();
+    trilinear_sample(volume, &Tensor::from_vec(grid, (b, m, 3), volume.device())?)
+}
+
+/// [`trilinear_sample`] on host memory, for inference over many queries (no autograd, rayon over the queries):
+/// `rows` is the volume channels-last, (B·D·H·W, C) for `dims = [B, D, H, W, C]`, and `grid` holds B·M points in
+/// [−1, 1]³ (x reads W, batch-major). Returns the (B·M, C) samples row-major; the same weights, corners and border
+/// rule as [`trilinear_sample`] (equal to rounding).
+pub fn trilinear_sample_rows(
+    rows: &[f32],
+    dims: [usize; 5],
+    grid: &[[f32; 3]],
+) -> Result<Vec<f32>> {
+    use rayon::prelude::*;
+    let [b, d, h, w, c] = dims;
+    if rows.len() != b * d * h * w * c || b == 0 || c == 0 || !grid.len().is_multiple_of(b) {
+        return Err(Error::invalid(format!(
+            "trilinear_sample_rows: {} values and {} queries do not fit a volume {dims:?}",
+            rows.len(),
+            grid.len()
+        )));
+    }
+    if let Some(i) = grid.iter().position(|g| g.iter().any(|v| !v.is_finite())) {
+        return Err(Error::invalid(format!(
+            "trilinear_sample_rows: non-finite query {i}"
+        )));
+    }
+    let m = grid.len() / b;
+    let sizes = [w, h, d];
+    let mut out = vec![0f32; grid.len() * c];
+    out.par_chunks_mut(c * 256)
+        .enumerate()
+        .for_each(|(chunk, block)| {
+            for (k, dst) in block.chunks_mut(c).enumerate() {
+                let q = chunk * 256 + k;
+                let bi = q / m;
+                let mut i0 = [0usize; 3];
+                let mut t = [0f32; 3];
+                for a in 0..3 {
+                    let max = (sizes[a] - 1) as f32;
+                    let pix = ((grid[q][a] + 1.0) * 0.5 * max).max(0.0).min(max);
+                    i0[a] = (pix.floor() as usize).min(sizes[a].saturating_sub(2));
+                    t[a] = pix - i0[a] as f32;
+                }
+                for corner in 0..8 {
+                    let (dx, dy, dz) = (corner & 1, (corner >> 1) & 1, (corner >> 2) & 1);
+                    let pick = |s: usize, t: f32| if s == 1 { t } else { 1.0 - t };
+                    let wgt = pick(dx, t[0]) * pick(dy, t[1]) * pick(dz, t[2]);
+                    let x = (i0[0] + dx).min(w - 1);
+                    let y = (i0[1] + dy).min(h - 1);
+                    let z = (i0[2] + dz).min(d - 1);
+                    let at = (((bi * d + z) * h + y) * w + x) * c;
+                    for (o, v) in dst.iter_mut().zip(&rows[at..at + c]) {
+                        *o += v * wgt;
+                    }
+                }
+            }
+        });
+    Ok(out)
+}
+
+/// The NOCS queries' grid coordinates for a volume indexed `[b, c, ix, iy, iz]`, as [`sample_at_nocs`] passes them.
+pub fn nocs_grid(queries: &[[f32; 3]], released_axes: bool) -> Vec<[f32; 3]> {
+    queries
         .iter()
-        .flat_map(|q| {
+        .map(|q| {
             let g = q.map(|v| v * 2.0 - 1.0);
             if released_axes {
                 g
@@ -310,6 +376,5 @@ pub fn sample_at_nocs(
                 [g[2], g[1], g[0]]
             }
         })
-        .collect();
-    trilinear_sample(volume, &Tensor::from_vec(grid, (b, m, 3), volume.device())?)
+        .collect()
 }

@@ -181,3 +181,244 @@ impl PointNet {
         Ok((max_points(&h)?, p1))
     }
 }
+
+/// A [`SharedMlp`] in inference mode with every BatchNorm folded into a neighbouring linear map: each layer is
+/// `x · Wᵀ + b`, then a ReLU or nothing. With `BnRelu` the BatchNorm scales its own layer's rows; with `ReluBn`
+/// it follows the ReLU and folds into the next layer's columns (a last `ReluBn` layer keeps a diagonal map of its
+/// own). The same maps as [`SharedMlp::forward_t`] with `train = false`, to rounding; made for dense decoders
+/// that read millions of queries per frame (GarmentNets' winding-number grid), where the BatchNorm's broadcasts
+/// cost more than the layers' GEMMs. Built from the running statistics at the time of the call.
+///
+/// ```
+/// use candle_core::{DType, Device, Tensor};
+/// use candle_nn::{VarBuilder, VarMap};
+/// use gaptdar::nn::point::{MlpOrder, SharedMlp};
+/// let vm = VarMap::new();
+/// let mlp = SharedMlp::new(&[3, 16, 1], MlpOrder::ReluBn, true, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+/// let x = Tensor::ones((5, 3), DType::F32, &Device::Cpu).unwrap();
+/// let folded = mlp.folded().unwrap().forward(&x).unwrap();
+/// let plain = mlp.forward_t(&x, false).unwrap();
+/// let gap = (folded - plain).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+/// assert!(gap < 1e-5);
+/// ```
+#[derive(Debug, Clone)]
+pub struct FoldedMlp {
+    /// (Wᵀ (in, out), bias (1, out), ReLU after the map)
+    layers: Vec<(Tensor, Tensor, bool)>,
+    /// The same maps on the host, f32: (Wᵀ row-major (in, out), bias, in, ReLU after), for
+    /// [`FoldedMlp::forward_rows_after_affine`]
+    host: Vec<(Vec<f32>, Vec<f32>, usize, bool)>,
+}
+
+/// A BatchNorm in inference mode as `a ⊙ x + c` (f64, per channel).
+fn batch_norm_affine(bn: &candle_nn::BatchNorm) -> Result<(Vec<f64>, Vec<f64>)> {
+    let host =
+        |t: &Tensor| -> Result<Vec<f64>> { Ok(t.to_dtype(candle_core::DType::F64)?.to_vec1()?) };
+    let mean = host(bn.running_mean())?;
+    let var = host(bn.running_var())?;
+    let (gamma, beta) = match bn.weight_and_bias() {
+        Some((w, b)) => (host(w)?, host(b)?),
+        None => (vec![1.0; mean.len()], vec![0.0; mean.len()]),
+    };
+    let a: Vec<f64> = var
+        .iter()
+        .zip(&gamma)
+        .map(|(v, g)| g / (v + bn.eps()).sqrt())
+        .collect();
+    let c = beta
+        .iter()
+        .zip(&mean)
+        .zip(&a)
+        .map(|((b, m), a)| b - m * a)
+        .collect();
+    Ok((a, c))
+}
+
+impl SharedMlp {
+    /// This MLP's inference-mode maps with the BatchNorms folded in ([`FoldedMlp`]).
+    pub fn folded(&self) -> Result<FoldedMlp> {
+        let host = |t: &Tensor| -> Result<Vec<f64>> {
+            Ok(t.to_dtype(candle_core::DType::F64)?
+                .flatten_all()?
+                .to_vec1()?)
+        };
+        // (W (out, in) row-major, b, relu) in f64; `pending`: the previous layer's BatchNorm after its ReLU
+        let mut maps: Vec<(Vec<f64>, Vec<f64>, usize, bool)> = Vec::new();
+        let mut pending: Option<(Vec<f64>, Vec<f64>)> = None;
+        for (w, b, bn) in &self.layers {
+            let (cout, cin) = w.dims2()?;
+            let (mut w, mut b) = (host(w)?, host(b)?);
+            if let Some((a, c)) = pending.take() {
+                // W (a ⊙ x + c) + b = (W diag a) x + (W c + b)
+                for o in 0..cout {
+                    let row = &mut w[o * cin..(o + 1) * cin];
+                    b[o] += row.iter().zip(&c).map(|(w, c)| w * c).sum::<f64>();
+                    row.iter_mut().zip(&a).for_each(|(w, a)| *w *= a);
+                }
+            }
+            let relu = match (bn, self.order) {
+                (None, _) => false,
+                (Some(bn), MlpOrder::BnRelu) => {
+                    // a ⊙ (W x + b) + c
+                    let (a, c) = batch_norm_affine(bn)?;
+                    for o in 0..cout {
+                        w[o * cin..(o + 1) * cin]
+                            .iter_mut()
+                            .for_each(|w| *w *= a[o]);
+                        b[o] = a[o] * b[o] + c[o];
+                    }
+                    true
+                }
+                (Some(bn), MlpOrder::ReluBn) => {
+                    pending = Some(batch_norm_affine(bn)?);
+                    true
+                }
+            };
+            maps.push((w, b, cin, relu));
+        }
+        if let Some((a, c)) = pending {
+            // the last layer's BatchNorm as a diagonal map of its own
+            let n = a.len();
+            let mut w = vec![0.0; n * n];
+            (0..n).for_each(|i| w[i * n + i] = a[i]);
+            maps.push((w, c, n, false));
+        }
+        let dev = self.layers.first().map(|l| l.0.device().clone());
+        let dev = dev.ok_or_else(|| Error::invalid("MLP has no layers"))?;
+        let dt = self.layers[0].0.dtype();
+        let host = maps
+            .iter()
+            .map(|(w, b, cin, relu)| {
+                let cout = b.len();
+                let wt = (0..cin * cout)
+                    .map(|k| w[(k % cout) * cin + k / cout] as f32)
+                    .collect();
+                (wt, b.iter().map(|&v| v as f32).collect(), *cin, *relu)
+            })
+            .collect();
+        let layers = maps
+            .into_iter()
+            .map(|(w, b, cin, relu)| {
+                let cout = b.len();
+                let w = Tensor::from_vec(w, (cout, cin), &dev)?.t()?.contiguous()?;
+                let b = Tensor::from_vec(b, (1, cout), &dev)?;
+                Ok((w.to_dtype(dt)?, b.to_dtype(dt)?, relu))
+            })
+            .collect::<Result<_>>()?;
+        Ok(FoldedMlp { layers, host })
+    }
+}
+
+impl FoldedMlp {
+    /// Number of maps (the MLP's layers, plus one when a last `ReluBn` BatchNorm stands alone).
+    pub fn len(&self) -> usize {
+        self.layers.len()
+    }
+
+    /// Whether there are no maps (never, for a folded [`SharedMlp`]).
+    pub fn is_empty(&self) -> bool {
+        self.layers.is_empty()
+    }
+
+    /// Map `i`'s affine part, `x · Wᵀ + b`, before its ReLU: (P, in) → (P, out).
+    pub fn affine(&self, i: usize, x: &Tensor) -> Result<Tensor> {
+        let (w, b, _) = self
+            .layers
+            .get(i)
+            .ok_or_else(|| Error::invalid(format!("folded MLP has no map {i}")))?;
+        Ok(x.matmul(w)?.broadcast_add(b)?)
+    }
+
+    /// From map `i`'s affine output (P, out_i): its ReLU, then maps `i + 1 ..` → (P, out).
+    pub fn forward_after_affine(&self, i: usize, pre: &Tensor) -> Result<Tensor> {
+        let relu = self
+            .layers
+            .get(i)
+            .ok_or_else(|| Error::invalid(format!("folded MLP has no map {i}")))?
+            .2;
+        let mut h = if relu { pre.relu()? } else { pre.clone() };
+        for j in i + 1..self.layers.len() {
+            h = self.affine(j, &h)?;
+            if self.layers[j].2 {
+                h = h.relu()?;
+            }
+        }
+        Ok(h)
+    }
+
+    /// [`FoldedMlp::forward_after_affine`] on host rows: `pre` holds P rows of map `i`'s affine output
+    /// (row-major, out_i wide; overwritten), the result P rows of the last map's. Blocks of rows run on rayon's
+    /// threads, each block's maps as one single-threaded GEMM over the bias, so the hidden activations stay in
+    /// cache and no element-wise pass runs on one core (f32 CPU only; the GEMMs sum in their own order).
+    pub fn forward_rows_after_affine(&self, i: usize, pre: &mut [f32]) -> Result<Vec<f32>> {
+        use rayon::prelude::*;
+        const BLOCK: usize = 512;
+        let width = self
+            .host
+            .get(i)
+            .ok_or_else(|| Error::invalid(format!("folded MLP has no map {i}")))?
+            .1
+            .len();
+        if !pre.len().is_multiple_of(width) {
+            return Err(Error::invalid(format!(
+                "folded MLP: {} values are not rows of map {i}'s {width} outputs",
+                pre.len()
+            )));
+        }
+        let out_width = self.host.last().map_or(width, |m| m.1.len());
+        let rows = pre.len() / width;
+        let mut out = vec![0f32; rows * out_width];
+        let relu_first = self.host[i].3;
+        pre.par_chunks_mut(BLOCK * width)
+            .zip(out.par_chunks_mut(BLOCK * out_width))
+            .for_each(|(h0, dst)| {
+                let m = h0.len() / width;
+                if relu_first {
+                    h0.iter_mut().for_each(|v| *v = v.max(0.0));
+                }
+                let mut h: Vec<f32> = Vec::new();
+                let mut next: Vec<f32> = Vec::new();
+                for (j, (wt, bias, cin, relu)) in self.host.iter().enumerate().skip(i + 1) {
+                    let n = bias.len();
+                    next.clear();
+                    (0..m).for_each(|_| next.extend_from_slice(bias));
+                    let lhs = if j == i + 1 { &h0[..] } else { &h[..] };
+                    // SAFETY: lhs is m × cin and wt cin × n, both row-major and contiguous; next is m × n.
+                    unsafe {
+                        super::sparse::ops::gemm_into(
+                            &mut next,
+                            true,
+                            m,
+                            n,
+                            *cin,
+                            super::sparse::ops::Mat {
+                                ptr: lhs.as_ptr(),
+                                rs: *cin as isize,
+                                cs: 1,
+                            },
+                            super::sparse::ops::Mat {
+                                ptr: wt.as_ptr(),
+                                rs: n as isize,
+                                cs: 1,
+                            },
+                        );
+                    }
+                    if *relu {
+                        next.iter_mut().for_each(|v| *v = v.max(0.0));
+                    }
+                    std::mem::swap(&mut h, &mut next);
+                }
+                if self.host.len() == i + 1 {
+                    dst.copy_from_slice(h0);
+                } else {
+                    dst.copy_from_slice(&h);
+                }
+            });
+        Ok(out)
+    }
+
+    /// All maps: (P, in) → (P, out).
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_after_affine(0, &self.affine(0, x)?)
+    }
+}

@@ -33,6 +33,7 @@ use crate::geom::marching_cubes::{
     gaussian_gradient_magnitude, marching_cubes, remove_faces_below,
 };
 use crate::nn::bins::{bin_cross_entropy, decode_bins, rows, to_rows};
+use crate::nn::grid::{nocs_grid, trilinear_sample_rows};
 use crate::{Error, Result};
 use candle_core::{Device, Tensor};
 use candle_nn::VarBuilder;
@@ -365,20 +366,43 @@ impl GarmentNets {
         })
     }
 
-    /// The winding number decoded on the `surface_resolution`³ NOCS grid (x slowest), in chunks.
+    /// The winding number decoded on the `surface_resolution`³ NOCS grid (x slowest) of a one-frame volume
+    /// (1, C, d, d, d), in chunks. On the CPU with inference maps only: the decoder's BatchNorms folded into its linear maps
+    /// ([`FoldedMlp`](crate::nn::point::FoldedMlp)), and its first map applied to the d³ voxels before the
+    /// trilinear read, which commutes with an affine map (the corner weights sum to one): the same field as
+    /// [`GarmentNets::winding_number`] to rounding, at a fraction of the cost (docs/benchmarks.md, "GarmentNets").
     pub fn decode_field(&self, volume: &Tensor) -> Result<Vec<f32>> {
+        let (b, c, d, h, w) = volume.dims5()?;
+        if b != 1 {
+            return Err(Error::invalid(format!(
+                "garmentnets: the surface is decoded one frame at a time, got a volume of {b}"
+            )));
+        }
         let r = self.cfg.inference.surface_resolution;
         let step = 1.0 / (r - 1) as f32;
         let grid: Vec<[f32; 3]> = (0..r * r * r)
             .map(|i| [i / (r * r), (i / r) % r, i % r].map(|v| v as f32 * step))
             .collect();
+        if !volume.device().is_cpu() {
+            // a GPU decodes the grid with the tensor ops where the volume lives
+            let mut out = Vec::with_capacity(grid.len());
+            for chunk in grid.chunks(1 << 16) {
+                let field = self.winding_number(volume, chunk, false)?;
+                out.extend(field.flatten_all()?.to_vec1::<f32>()?);
+            }
+            return Ok(out);
+        }
+        let mlp = self.volume.wnf_decoder.folded()?;
+        // (1, C, d, h, w) -> (d·h·w, C) -> first map (d·h·w, H1), read at the queries below
+        let voxels = volume.permute((0, 2, 3, 4, 1))?.reshape((d * h * w, c))?;
+        let first = mlp.affine(0, &voxels)?;
+        let hidden = first.dim(1)?;
+        let first = first.flatten_all()?.to_vec1::<f32>()?;
         let mut out = Vec::with_capacity(grid.len());
         for chunk in grid.chunks(1 << 16) {
-            out.extend(
-                self.winding_number(volume, chunk, false)?
-                    .flatten_all()?
-                    .to_vec1::<f32>()?,
-            );
+            let at = nocs_grid(chunk, self.cfg.released_volume_axes);
+            let mut pre = trilinear_sample_rows(&first, [1, d, h, w, hidden], &at)?;
+            out.extend(mlp.forward_rows_after_affine(0, &mut pre)?);
         }
         Ok(out)
     }

@@ -11,6 +11,7 @@ use candle_nn::{Init, VarBuilder};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+use super::batch_norm::batch_norm_rows;
 use super::ops::{add_bias, expand_points, mean_points, mul_channels};
 use crate::{Error, Result};
 
@@ -254,12 +255,18 @@ impl PositionEmbedding {
     /// (B, N, cin) → (B, N, d).
     pub fn forward_t(&self, pos: &Tensor, train: bool) -> Result<Tensor> {
         let h = add_bias(&apply(pos, &self.w1)?, &self.b1)?;
-        // BN1d over channels: (B, N, d) -> (B, d, N)
-        let h = self
-            .bn
-            .forward_t(&h.transpose(1, 2)?.contiguous()?, train)?
-            .relu()?;
-        let h = h.transpose(1, 2)?;
+        let h = if train {
+            // BN1d over channels, statistics over B·N: the (B·N, d) rows in one fused op
+            let (b, n, d) = h.dims3()?;
+            batch_norm_rows(&self.bn, &h.reshape((b * n, d))?, true, true)?.reshape((b, n, d))?
+        } else {
+            // (B, N, d) -> (B, d, N)
+            let h = self
+                .bn
+                .forward_t(&h.transpose(1, 2)?.contiguous()?, train)?
+                .relu()?;
+            h.transpose(1, 2)?
+        };
         add_bias(&apply(&h, &self.w2)?, &self.b2)
     }
 }

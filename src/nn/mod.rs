@@ -7,6 +7,7 @@
 //! code is ambiguous.
 
 pub mod attention;
+pub mod batch_norm;
 pub mod bins;
 pub mod chamfer;
 mod conv3d_cpu;

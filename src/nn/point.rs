@@ -1,9 +1,10 @@
 //! Point-set blocks: shared MLP / PointNet (3-D or 2-D input), and PointNet++ set abstraction (farthest point
 //! sampling, ball query, grouping) and feature propagation (3-NN inverse-distance interpolation).
 
-use candle_core::{ModuleT, Tensor};
+use candle_core::Tensor;
 use candle_nn::{Init, VarBuilder};
 
+use super::batch_norm::batch_norm_rows;
 use super::ops::{add_bias, max_points};
 use crate::{Error, Result};
 
@@ -111,8 +112,8 @@ impl SharedMlp {
         let y = match bn {
             None => y,
             Some(bn) => match self.order {
-                MlpOrder::BnRelu => bn.forward_t(&y, train)?.relu()?,
-                MlpOrder::ReluBn => bn.forward_t(&y.relu()?, train)?,
+                MlpOrder::BnRelu => batch_norm_rows(bn, &y, train, true)?,
+                MlpOrder::ReluBn => batch_norm_rows(bn, &y.relu()?, train, false)?,
             },
         };
         let mut out = dims;
@@ -176,7 +177,7 @@ impl PointNet {
             // (B, N, C) -> (B·N, C) for the BatchNorm over all points
             let dims = h.dims().to_vec();
             let c = *dims.last().unwrap_or(&0);
-            h = bn.forward_t(&h.reshape(((), c))?, train)?.reshape(dims)?;
+            h = batch_norm_rows(bn, &h.reshape(((), c))?, train, false)?.reshape(dims)?;
         }
         Ok((max_points(&h)?, p1))
     }

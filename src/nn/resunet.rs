@@ -94,10 +94,7 @@ impl BasicBlock {
     }
     /// Forward; `train` selects batch statistics.
     pub fn forward_t(&self, x: &SparseTensor, train: bool) -> Result<SparseTensor> {
-        let h = self
-            .norm1
-            .forward_t(&self.conv1.forward(x)?, train)?
-            .relu()?;
+        let h = self.norm1.forward_relu_t(&self.conv1.forward(x)?, train)?;
         let h = self.norm2.forward_t(&self.conv2.forward(&h)?, train)?;
         h.map_features(|f| (f + x.features())?.relu())
     }

@@ -1,11 +1,12 @@
 //! Sparse layers: [`SparseConv3d`] (submanifold / strided), [`SparseConvTranspose3d`], [`SparseBatchNorm`].
 
-use candle_core::{ModuleT, Tensor};
+use candle_core::Tensor;
 use candle_nn::{Init, VarBuilder};
 
 use super::kmap::{Direction, KernelMap};
 use super::ops::{sparse_conv, ConvPath};
 use super::tensor::SparseTensor;
+use crate::nn::batch_norm::batch_norm_rows;
 use crate::nn::ops::add_bias;
 use crate::{Error, Result};
 
@@ -221,7 +222,16 @@ impl SparseBatchNorm {
                 "sparse batch norm in training needs at least 2 active sites",
             ));
         }
-        x.with_features(self.bn.forward_t(x.features(), train)?)
+        x.with_features(batch_norm_rows(&self.bn, x.features(), train, false)?)
+    }
+    /// [`SparseBatchNorm::forward_t`], then a ReLU (one fused op in training on the CPU).
+    pub fn forward_relu_t(&self, x: &SparseTensor, train: bool) -> Result<SparseTensor> {
+        if train && x.len() < 2 {
+            return Err(Error::invalid(
+                "sparse batch norm in training needs at least 2 active sites",
+            ));
+        }
+        x.with_features(batch_norm_rows(&self.bn, x.features(), train, true)?)
     }
     /// The underlying candle BatchNorm (running statistics).
     pub fn inner(&self) -> &candle_nn::BatchNorm {

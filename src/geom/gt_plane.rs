@@ -100,7 +100,10 @@ pub fn hemisphere_directions(n: usize) -> Vec<[f32; 3]> {
 
 /// A validated mesh in f64 with the raster window shared by every direction.
 struct RasterMesh {
-    tris: Vec<[[f64; 3]; 3]>,
+    verts: Vec<[f64; 3]>,
+    faces: Vec<[u32; 3]>,
+    /// Per face `(v1 − v0) × (v2 − v0)`, twice its area along its normal (each direction's projected area).
+    cross: Vec<[f64; 3]>,
     /// Area-weighted centroid: the window's centre.
     centre: [f64; 3],
     /// Largest vertex distance from `centre`: the window's half-size, so every projection fits.
@@ -130,7 +133,9 @@ impl RasterMesh {
             return Err(Error::invalid("GT plane: the mesh has no faces"));
         }
         let n = mesh.verts.len();
-        let mut tris = Vec::with_capacity(mesh.faces.len());
+        let verts: Vec<[f64; 3]> = mesh.verts.iter().map(|v| v.map(f64::from)).collect();
+        let mut crosses = Vec::with_capacity(mesh.faces.len());
+        let mut used = vec![false; n];
         let (mut area, mut weighted) = (0f64, [0f64; 3]);
         for (fi, f) in mesh.faces.iter().enumerate() {
             if f.iter().any(|&i| i as usize >= n) {
@@ -138,7 +143,7 @@ impl RasterMesh {
                     "GT plane: face {fi} {f:?} indexes past the {n} vertices"
                 )));
             }
-            let t = f.map(|i| mesh.verts[i as usize].map(f64::from));
+            let t = f.map(|i| verts[i as usize]);
             if !t.iter().flatten().all(|c| c.is_finite()) {
                 return Err(Error::invalid(format!(
                     "GT plane: face {fi} has a non-finite vertex"
@@ -150,19 +155,24 @@ impl RasterMesh {
             for k in 0..3 {
                 weighted[k] += a * (t[0][k] + t[1][k] + t[2][k]) / 3.0;
             }
-            tris.push(t);
+            crosses.push(normal);
+            f.iter().for_each(|&i| used[i as usize] = true);
         }
         if area <= 0.0 {
             return Err(Error::invalid("GT plane: the mesh has no area"));
         }
         let centre = weighted.map(|c| c / area);
-        let radius = tris
+        // the vertices of some face (a vertex no face uses does not widen the window)
+        let radius = verts
             .iter()
-            .flatten()
-            .map(|v| dot(sub(*v, centre), sub(*v, centre)).sqrt())
+            .zip(&used)
+            .filter(|(_, u)| **u)
+            .map(|(v, _)| dot(sub(*v, centre), sub(*v, centre)).sqrt())
             .fold(0f64, f64::max);
         Ok(RasterMesh {
-            tris,
+            verts,
+            faces: mesh.faces.clone(),
+            cross: crosses,
             centre,
             radius,
             surface_area: area,
@@ -182,10 +192,12 @@ impl RasterMesh {
                 (dot(r, e2) + self.radius) / h - 0.5,
             ]
         };
+        // each vertex projected once per direction (the same numbers for every face that uses it)
+        let pixels: Vec<[f64; 2]> = self.verts.iter().map(|&v| to_pixel(v)).collect();
         let mut projected = 0f64;
-        for t in &self.tris {
-            projected += 0.5 * dot(cross(sub(t[1], t[0]), sub(t[2], t[0])), u).abs();
-            rasterize(t.map(to_pixel), res, counts);
+        for (f, n) in self.faces.iter().zip(&self.cross) {
+            projected += 0.5 * dot(*n, u).abs();
+            rasterize(f.map(|i| pixels[i as usize]), res, counts);
         }
         let (mut covered, mut overlap) = (0u64, 0u64);
         for &c in counts.iter() {
@@ -201,53 +213,66 @@ impl RasterMesh {
     }
 }
 
-/// The edge function of the line through `a` and `b` at `x`, with the endpoints taken in lexicographic order so
-/// that the two triangles sharing an edge evaluate bit-identical values (of opposite meaning).
-fn canonical_edge(a: [f64; 2], b: [f64; 2], x: [f64; 2]) -> f64 {
-    let (p, q) = if (a[0], a[1]) <= (b[0], b[1]) {
-        (a, b)
-    } else {
-        (b, a)
-    };
-    (q[0] - p[0]) * (x[1] - p[1]) - (q[1] - p[1]) * (x[0] - p[0])
-}
-
 /// Adds 1 to the count of every pixel centre `(j, i)` (pixel units) inside triangle `p`. A centre on an edge
 /// belongs to the triangle on the edge's positive side (the side a point nudged up and infinitesimally left lands
 /// on), so a centre on an edge or vertex shared by non-overlapping triangles is counted exactly once. Degenerate
 /// (edge-on) triangles cover nothing.
 fn rasterize(p: [[f64; 2]; 3], res: usize, counts: &mut [u32]) {
-    let edges = [(1, 2, 0), (2, 0, 1), (0, 1, 2)];
-    // side of each edge's line the triangle lies on (the sign at the opposite vertex)
-    let sides = edges.map(|(a, b, c)| canonical_edge(p[a], p[b], p[c]).signum());
-    if sides.iter().any(|s| *s == 0.0 || s.is_nan()) {
-        return;
-    }
+    // floor and ceil of pixel coordinates (|x| ≪ 2⁵²) without a libm call: exact, up to the sign of a zero
+    let floor = |x: f64| {
+        let t = x as i64 as f64;
+        if t > x {
+            t - 1.0
+        } else {
+            t
+        }
+    };
+    let ceil = |x: f64| {
+        let t = x as i64 as f64;
+        if t < x {
+            t + 1.0
+        } else {
+            t
+        }
+    };
     let last = (res - 1) as f64;
-    let lo = |k: usize| {
-        p.iter()
-            .map(|q| q[k])
-            .fold(f64::INFINITY, f64::min)
-            .ceil()
-            .max(0.0)
-    };
-    let hi = |k: usize| {
-        p.iter()
-            .map(|q| q[k])
-            .fold(f64::NEG_INFINITY, f64::max)
-            .floor()
-            .min(last)
-    };
+    let lo = |k: usize| ceil(p[0][k].min(p[1][k]).min(p[2][k])).max(0.0);
+    let hi = |k: usize| floor(p[0][k].max(p[1][k]).max(p[2][k])).min(last);
+    // most faces of a garment cover few or no pixel centres: the window test first
     let (j0, j1, i0, i1) = (lo(0), hi(0), lo(1), hi(1));
-    if j0 > j1 || i0 > i1 {
+    if !(j0 <= j1 && i0 <= i1) {
         return;
     }
+    // each edge's function (q − p) × (x − p) with its endpoints in lexicographic order, so that the two faces
+    // sharing an edge evaluate bit-identical values (of opposite meaning); (p, q − p) computed once per face
+    let edges = [(1, 2, 0), (2, 0, 1), (0, 1, 2)].map(|(a, b, c)| {
+        let (from, to) = if (p[a][0], p[a][1]) <= (p[b][0], p[b][1]) {
+            (p[a], p[b])
+        } else {
+            (p[b], p[a])
+        };
+        let d = [to[0] - from[0], to[1] - from[1]];
+        // side of the edge's line the face lies on (the sign at the opposite vertex)
+        let side = d[0] * (p[c][1] - from[1]) - d[1] * (p[c][0] - from[0]);
+        (from, d, side)
+    });
+    if edges.iter().any(|e| e.2 == 0.0 || e.2.is_nan()) {
+        return;
+    }
+    // inside an edge: strictly on the face's side, or on the line when the face lies on its positive side
+    let positive = edges.map(|e| e.2 > 0.0);
     for i in i0 as usize..=i1 as usize {
+        // the row's term d₀ (y − p₁) of each edge, the same product for every pixel of the row
+        let row = edges.map(|(from, d, _)| d[0] * (i as f64 - from[1]));
         for j in j0 as usize..=j1 as usize {
-            let x = [j as f64, i as f64];
-            let inside = edges.iter().zip(&sides).all(|(&(a, b, _), &s)| {
-                let e = canonical_edge(p[a], p[b], x);
-                e * s > 0.0 || (e == 0.0 && s > 0.0)
+            let inside = (0..3).all(|k| {
+                let (from, d, _) = edges[k];
+                let e = row[k] - d[1] * (j as f64 - from[0]);
+                if positive[k] {
+                    e >= 0.0
+                } else {
+                    e < 0.0
+                }
             });
             if inside {
                 counts[i * res + j] += 1;
@@ -348,6 +373,40 @@ pub fn offset_targets(points: &[[f32; 3]], pivot: [f32; 3]) -> Vec<[f32; 3]> {
 #[cfg(test)]
 mod tests {
     use super::rasterize;
+
+    #[test]
+    fn counts_match_a_naive_point_in_triangle_test_off_the_grid() {
+        use rand::{Rng, SeedableRng};
+        // vertices anywhere (some outside the raster, thin and large faces): no centre lies on an edge
+        let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let res = 24;
+        let mut tris = Vec::new();
+        for _ in 0..400 {
+            let c = [r.random_range(-3.0..27.0), r.random_range(-3.0..27.0)];
+            let s: f64 = r.random_range(0.2..9.0);
+            tris.push([0; 3].map(|_: i32| {
+                [c[0] + r.random_range(-s..s), c[1] + r.random_range(-s..s)]
+            }));
+        }
+        let got = counts(&tris, res);
+        let cross = |a: [f64; 2], b: [f64; 2], x: [f64; 2]| {
+            (b[0] - a[0]) * (x[1] - a[1]) - (b[1] - a[1]) * (x[0] - a[0])
+        };
+        let mut want = vec![0u32; res * res];
+        for t in &tris {
+            for i in 0..res {
+                for j in 0..res {
+                    let x = [j as f64, i as f64];
+                    let e = [cross(t[0], t[1], x), cross(t[1], t[2], x), cross(t[2], t[0], x)];
+                    if e.iter().all(|v| *v > 0.0) || e.iter().all(|v| *v < 0.0) {
+                        want[i * res + j] += 1;
+                    }
+                }
+            }
+        }
+        assert!(want.iter().filter(|c| **c > 1).count() > 20, "overlaps are exercised");
+        assert_eq!(got, want);
+    }
 
     /// Triangles whose vertices sit on pixel centres, so many centres lie exactly on shared edges and vertices.
     fn counts(tris: &[[[f64; 2]; 3]], res: usize) -> Vec<u32> {

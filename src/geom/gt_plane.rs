@@ -384,9 +384,9 @@ mod tests {
         for _ in 0..400 {
             let c = [r.random_range(-3.0..27.0), r.random_range(-3.0..27.0)];
             let s: f64 = r.random_range(0.2..9.0);
-            tris.push([0; 3].map(|_: i32| {
-                [c[0] + r.random_range(-s..s), c[1] + r.random_range(-s..s)]
-            }));
+            tris.push(
+                [0; 3].map(|_: i32| [c[0] + r.random_range(-s..s), c[1] + r.random_range(-s..s)]),
+            );
         }
         let got = counts(&tris, res);
         let cross = |a: [f64; 2], b: [f64; 2], x: [f64; 2]| {
@@ -397,14 +397,21 @@ mod tests {
             for i in 0..res {
                 for j in 0..res {
                     let x = [j as f64, i as f64];
-                    let e = [cross(t[0], t[1], x), cross(t[1], t[2], x), cross(t[2], t[0], x)];
+                    let e = [
+                        cross(t[0], t[1], x),
+                        cross(t[1], t[2], x),
+                        cross(t[2], t[0], x),
+                    ];
                     if e.iter().all(|v| *v > 0.0) || e.iter().all(|v| *v < 0.0) {
                         want[i * res + j] += 1;
                     }
                 }
             }
         }
-        assert!(want.iter().filter(|c| **c > 1).count() > 20, "overlaps are exercised");
+        assert!(
+            want.iter().filter(|c| **c > 1).count() > 20,
+            "overlaps are exercised"
+        );
         assert_eq!(got, want);
     }
 

@@ -225,3 +225,26 @@ fn fused_batch_norm_is_candles_batch_norm_with_its_running_statistics_and_gradie
         assert!(e < 1e-6, "relu {relu}: fd {e}");
     }
 }
+
+#[test]
+fn exp_affine_is_affine_then_exp_and_has_fd_gradients() {
+    let mut r = rng(41);
+    for dtype in [DType::F32, DType::F64] {
+        // more elements than one parallel chunk, and a strided input
+        let x = rand_t(&mut r, &[3, 150, 80], dtype)
+            .transpose(1, 2)
+            .unwrap();
+        let got = ops::exp_affine(&x, 2.5, -2.5).unwrap();
+        let want = x.affine(2.5, -2.5).unwrap().exp().unwrap();
+        assert_eq!(got.dims(), want.dims());
+        assert_eq!(flat(&got), flat(&want), "{dtype:?}");
+    }
+    let x = var(rand_t(&mut r, &[7, 9], DType::F64));
+    let e = grad_check(
+        &[x.clone()],
+        &|| ops::exp_affine(x.as_tensor(), 1.7, -0.4).unwrap(),
+        30,
+        2,
+    );
+    assert!(e < 1e-6, "fd {e}");
+}

@@ -12,7 +12,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::batch_norm::batch_norm_rows;
-use super::ops::{add_bias, expand_points, mean_points, mul_channels};
+use super::ops::{add_bias, exp_affine, expand_points, mean_points, mul_channels};
 use crate::{Error, Result};
 
 fn linear_w(cin: usize, cout: usize, std: f64, name: &str, vb: &VarBuilder) -> Result<Tensor> {
@@ -140,7 +140,7 @@ impl OffsetAttention {
         let (b, nq, nk) = (q.dim(0)?, q.dim(1)?, k.dim(1)?);
         // (B, Nq, Nk): cosine similarities s lie in [−1, 1], so exp(τ(s − 1)) ∈ (0, 1] needs no max shift.
         let s = q.matmul(&k.transpose(1, 2)?.contiguous()?)?;
-        let e = s.affine(self.temperature, -self.temperature)?.exp()?;
+        let e = exp_affine(&s, self.temperature, -self.temperature)?;
         // Softmax over keys A = E / r with row sums r = E·1 (B, Nq, 1); the second normalisation divides column
         // k by c_k = Σ_q A_qk = (1/r)ᵀE. So A′V = diag(1/r) E (V ⊘ (c + 1e-9)): every N² op is a product.
         let ones = Tensor::ones((b, nk, 1), e.dtype(), e.device())?;

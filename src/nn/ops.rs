@@ -15,7 +15,7 @@
 //! assert_eq!(y.to_vec2::<f32>().unwrap(), [[11., 22.], [13., 24.]]);
 //! ```
 
-use candle_core::Tensor;
+use candle_core::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor};
 
 use crate::{Error, Result};
 
@@ -100,4 +100,74 @@ pub fn channel_affine(x: &Tensor, w: Option<&Tensor>, b: Option<&Tensor>) -> Res
 /// Max over the points axis, (B, N, C) → (B, C), reduced along a contiguous axis.
 pub fn max_points(x: &Tensor) -> Result<Tensor> {
     Ok(x.transpose(1, 2)?.contiguous()?.max(2)?)
+}
+
+/// `exp(x · scale + shift)`, element-wise, the two N² passes of an attention's scores as one pass on rayon's
+/// threads (CPU f32 / f64; other devices run candle's `affine` and `exp`). The same operations as
+/// `x.affine(scale, shift)?.exp()` element by element, so the same values; differentiable in `x`.
+///
+/// ```
+/// use candle_core::{Device, Tensor};
+/// let s = Tensor::new(&[0f32, 1.0], &Device::Cpu).unwrap();
+/// let e = gaptdar::nn::ops::exp_affine(&s, 2.0, -2.0).unwrap().to_vec1::<f32>().unwrap();
+/// assert!((e[0] - (-2f32).exp()).abs() < 1e-7 && e[1] == 1.0);
+/// ```
+pub fn exp_affine(x: &Tensor, scale: f64, shift: f64) -> Result<Tensor> {
+    if !x.device().is_cpu() || !matches!(x.dtype(), DType::F32 | DType::F64) {
+        return Ok(x.affine(scale, shift)?.exp()?);
+    }
+    Ok(x.contiguous()?.apply_op1(ExpAffine { scale, shift })?)
+}
+
+struct ExpAffine {
+    scale: f64,
+    shift: f64,
+}
+
+impl CustomOp1 for ExpAffine {
+    fn name(&self) -> &'static str {
+        "exp-affine"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        use rayon::prelude::*;
+        const CHUNK: usize = 1 << 14;
+        let Some((a, b)) = l.contiguous_offsets() else {
+            candle_core::bail!("exp_affine needs a contiguous input")
+        };
+        let out = match s {
+            CpuStorage::F32(v) => {
+                // candle's affine casts its factors to the element type
+                let (m, c) = (self.scale as f32, self.shift as f32);
+                let mut out = vec![0f32; b - a];
+                out.par_chunks_mut(CHUNK)
+                    .zip(v[a..b].par_chunks(CHUNK))
+                    .for_each(|(o, x)| {
+                        o.iter_mut()
+                            .zip(x)
+                            .for_each(|(o, x)| *o = (x * m + c).exp())
+                    });
+                CpuStorage::F32(out)
+            }
+            CpuStorage::F64(v) => {
+                let (m, c) = (self.scale, self.shift);
+                let mut out = vec![0f64; b - a];
+                out.par_chunks_mut(CHUNK)
+                    .zip(v[a..b].par_chunks(CHUNK))
+                    .for_each(|(o, x)| {
+                        o.iter_mut()
+                            .zip(x)
+                            .for_each(|(o, x)| *o = (x * m + c).exp())
+                    });
+                CpuStorage::F64(out)
+            }
+            _ => candle_core::bail!("exp_affine supports f32 and f64"),
+        };
+        Ok((out, l.shape().clone()))
+    }
+
+    fn bwd(&self, _x: &Tensor, res: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        // d/dx exp(x·m + c) = m · exp(x·m + c)
+        Ok(Some((grad * res)?.affine(self.scale, 0.0)?))
+    }
 }

@@ -62,6 +62,7 @@ impl NocsPredictor {
         dev: &Device,
         train: bool,
     ) -> Result<Tensor> {
+        let _span = tracing::info_span!("backbone").entered();
         let n = pos.len() / b;
         let batch: Vec<u32> = (0..pos.len()).map(|i| (i / n) as u32).collect();
         let feats = rows(rgb, 1, dev)?.squeeze(0)?;
@@ -108,7 +109,10 @@ impl NocsPredictor {
             (Some(prior), true) => Tensor::cat(&[rows(&x.pos2, b, dev)?, rows(prior, b, dev)?], 2)?,
             _ => rows(&x.pos2, b, dev)?,
         };
-        let fused = self.transformer.forward_t(&f1, &p1, &f2, &p2, train)?;
+        let fused = {
+            let _span = tracing::info_span!("transformer").entered();
+            self.transformer.forward_t(&f1, &p1, &f2, &p2, train)?
+        };
         let features = self.fea_layer.forward_t(&fused, train)?;
         let logits = self.nocs_layer.forward_t(&features, train)?;
         // (B, N, bins·3) -> (B, N, bins, 3): the flat index is bin·3 + axis.

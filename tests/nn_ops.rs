@@ -241,7 +241,7 @@ fn exp_affine_is_affine_then_exp_and_has_fd_gradients() {
     }
     let x = var(rand_t(&mut r, &[7, 9], DType::F64));
     let e = grad_check(
-        &[x.clone()],
+        std::slice::from_ref(&x),
         &|| ops::exp_affine(x.as_tensor(), 1.7, -0.4).unwrap(),
         30,
         2,

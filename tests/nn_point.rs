@@ -581,6 +581,8 @@ fn folded_mlp_is_the_inference_mlp_for_both_orders() {
             let vm = VarMap::new();
             let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
             let mlp = SharedMlp::new(&[6, 16, 8, 3], order, plain_last, vb).unwrap();
+            // seeded weights (candle's initialisation is not), then trained-looking BatchNorms
+            seed_vars(&vm, 4, 0.8);
             perturb_batch_norms(&vm, 9);
             let want = mlp.forward_t(&x, false).unwrap();
             let folded = mlp.folded().unwrap();

@@ -91,12 +91,21 @@ impl NocsPredictor {
     ) -> Result<(Tensor, Tensor)> {
         let _span = tracing::info_span!("nocs_predictor").entered();
         let b = x.batch_size;
-        // the two frames' backbones are independent: one per core (a tracker's single stream leaves one idle)
-        let (f1, f2) = rayon::join(
-            || self.frame_features(cfg, &x.pos1, &x.rgb1, b, dev, train),
-            || self.frame_features(cfg, &x.pos2, &x.rgb2, b, dev, train),
-        );
-        let (f1, f2) = (f1?, f2?);
+        // In inference the two frames' backbones are independent: one per core (a tracker's single stream leaves
+        // one idle). In training both update the same BatchNorms' running statistics, in this order.
+        let (f1, f2) = if train {
+            let f1 = self.frame_features(cfg, &x.pos1, &x.rgb1, b, dev, train)?;
+            (
+                f1,
+                self.frame_features(cfg, &x.pos2, &x.rgb2, b, dev, train)?,
+            )
+        } else {
+            let (f1, f2) = rayon::join(
+                || self.frame_features(cfg, &x.pos1, &x.rgb1, b, dev, train),
+                || self.frame_features(cfg, &x.pos2, &x.rgb2, b, dev, train),
+            );
+            (f1?, f2?)
+        };
         // Template position = [xyz, previous NOCS] (B, N, 6); search position = xyz (B, N, 3), or with the
         // nearest-point prior [xyz, previous NOCS of the nearest frame-k point] (B, N, 6).
         let p1 = Tensor::cat(&[rows(&x.pos1, b, dev)?, rows(&x.nocs1, b, dev)?], 2)?;

@@ -8,7 +8,8 @@
 
 use std::sync::{Arc, Mutex};
 
-use candle_core::{CpuStorage, CustomOp3, DType, Layout, Shape, Tensor, Var};
+use candle_core::backend::BackendStorage;
+use candle_core::{CpuStorage, CustomOp3, DType, Layout, Shape, Tensor, Var, WithDType};
 
 use crate::{Error, Result};
 
@@ -101,58 +102,30 @@ struct BatchNormTrain {
     stats: Arc<Mutex<Option<Stats>>>,
 }
 
-/// f32 / f64 element for the host loops: per-element work in the element type (vectorisable), sums in f64.
-trait Real:
-    Copy
-    + Send
-    + Sync
-    + 'static
-    + std::ops::Add<Output = Self>
-    + std::ops::Mul<Output = Self>
-    + PartialOrd
-{
-    const ZERO: Self;
-    fn f64(self) -> f64;
-    fn of(v: f64) -> Self;
-}
-impl Real for f32 {
-    const ZERO: Self = 0.0;
-    fn f64(self) -> f64 {
-        f64::from(self)
-    }
-    fn of(v: f64) -> Self {
-        v as f32
-    }
-}
-impl Real for f64 {
-    const ZERO: Self = 0.0;
-    fn f64(self) -> f64 {
-        self
-    }
-    fn of(v: f64) -> Self {
-        v
-    }
+fn slice<'a, T>(v: &'a [T], l: &Layout) -> candle_core::Result<&'a [T]> {
+    super::contiguous_slice(v, l, "fused batch norm")
 }
 
-fn slice<'a, T>(v: &'a [T], l: &Layout) -> candle_core::Result<&'a [T]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&v[a..b]),
-        None => candle_core::bail!("fused batch norm needs contiguous inputs"),
+/// f32 or f64 only (candle's other float types are not run here).
+fn check_float(dtype: DType) -> candle_core::Result<()> {
+    if !matches!(dtype, DType::F32 | DType::F64) {
+        candle_core::bail!("fused batch norm supports f32 and f64, got {dtype:?}")
     }
+    Ok(())
 }
 
 /// Per-channel mean and biased variance of (P, C) rows, two passes in f64.
-fn moments<T: Real>(x: &[T], c: usize) -> (Vec<f64>, Vec<f64>) {
+fn moments<T: WithDType>(x: &[T], c: usize) -> (Vec<f64>, Vec<f64>) {
     let p = (x.len() / c).max(1) as f64;
     let mut mean = vec![0f64; c];
     for row in x.chunks_exact(c) {
-        mean.iter_mut().zip(row).for_each(|(m, v)| *m += v.f64());
+        mean.iter_mut().zip(row).for_each(|(m, v)| *m += v.to_f64());
     }
     mean.iter_mut().for_each(|m| *m /= p);
     let mut var = vec![0f64; c];
     for row in x.chunks_exact(c) {
         for ((s, v), m) in var.iter_mut().zip(row).zip(&mean) {
-            let d = v.f64() - m;
+            let d = v.to_f64() - m;
             *s += d * d;
         }
     }
@@ -161,16 +134,17 @@ fn moments<T: Real>(x: &[T], c: usize) -> (Vec<f64>, Vec<f64>) {
 }
 
 impl BatchNormTrain {
-    fn forward<T: Real>(&self, x: &[T], gamma: &[T], beta: &[T]) -> (Vec<T>, Stats) {
+    fn forward<T: WithDType>(&self, x: &[T], gamma: &[T], beta: &[T]) -> (Vec<T>, Stats) {
         let c = gamma.len();
         let (mean, var) = moments(x, c);
         let inv_std: Vec<f64> = var.iter().map(|v| 1.0 / (v + self.eps).sqrt()).collect();
-        let gamma: Vec<f64> = gamma.iter().map(|g| g.f64()).collect();
+        let gamma: Vec<f64> = gamma.iter().map(|g| g.to_f64()).collect();
         // y = x · scale + shift per channel, scale = γ / σ, shift = β − μ · scale
-        let scale: Vec<T> = (0..c).map(|k| T::of(gamma[k] * inv_std[k])).collect();
+        let scale: Vec<T> = (0..c).map(|k| T::from_f64(gamma[k] * inv_std[k])).collect();
         let shift: Vec<T> = (0..c)
-            .map(|k| T::of(beta[k].f64() - mean[k] * gamma[k] * inv_std[k]))
+            .map(|k| T::from_f64(beta[k].to_f64() - mean[k] * gamma[k] * inv_std[k]))
             .collect();
+        let zero = T::zero();
         let mut y = Vec::with_capacity(x.len());
         for row in x.chunks_exact(c) {
             let out = row
@@ -179,7 +153,7 @@ impl BatchNormTrain {
                 .zip(&shift)
                 .map(|((&v, &a), &b)| v * a + b);
             if self.relu {
-                y.extend(out.map(|v| if v > T::ZERO { v } else { T::ZERO }));
+                y.extend(out.map(|v| if v > zero { v } else { zero }));
             } else {
                 y.extend(out);
             }
@@ -208,16 +182,23 @@ impl CustomOp3 for BatchNormTrain {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (y, stats) = match (s1, s2, s3) {
-            (CpuStorage::F32(x), CpuStorage::F32(g), CpuStorage::F32(b)) => {
-                let (y, s) = self.forward(slice(x, l1)?, slice(g, l2)?, slice(b, l3)?);
-                (CpuStorage::F32(y), s)
-            }
-            (CpuStorage::F64(x), CpuStorage::F64(g), CpuStorage::F64(b)) => {
-                let (y, s) = self.forward(slice(x, l1)?, slice(g, l2)?, slice(b, l3)?);
-                (CpuStorage::F64(y), s)
-            }
-            _ => candle_core::bail!("fused batch norm supports f32 and f64"),
+        check_float(s1.dtype())?;
+        fn run<T: WithDType>(
+            op: &BatchNormTrain,
+            (s1, l1): (&CpuStorage, &Layout),
+            (s2, l2): (&CpuStorage, &Layout),
+            (s3, l3): (&CpuStorage, &Layout),
+        ) -> candle_core::Result<(CpuStorage, Stats)> {
+            let x = slice(T::cpu_storage_as_slice(s1)?, l1)?;
+            let g = slice(T::cpu_storage_as_slice(s2)?, l2)?;
+            let b = slice(T::cpu_storage_as_slice(s3)?, l3)?;
+            let (y, stats) = op.forward(x, g, b);
+            Ok((T::to_cpu_storage_owned(y), stats))
+        }
+        let args = ((s1, l1), (s2, l2), (s3, l3));
+        let (y, stats) = match s1.dtype() {
+            DType::F32 => run::<f32>(self, args.0, args.1, args.2)?,
+            _ => run::<f64>(self, args.0, args.1, args.2)?,
         };
         match self.stats.lock() {
             Ok(mut slot) => *slot = Some(stats),
@@ -258,16 +239,17 @@ struct BatchNormBwd {
 }
 
 impl BatchNormBwd {
-    fn backward<T: Real>(&self, s: &Stats, x: &[T], grad: &[T], y: &[T]) -> Vec<T> {
+    fn backward<T: WithDType>(&self, s: &Stats, x: &[T], grad: &[T], y: &[T]) -> Vec<T> {
         let c = s.mean.len();
         let p = (x.len() / c).max(1);
         // the ReLU's mask, then Σ g and Σ g (x − μ) per channel
+        let zero = T::zero();
         let mut g: Vec<T> = Vec::with_capacity(x.len());
         if self.relu {
             g.extend(
                 grad.iter()
                     .zip(y)
-                    .map(|(&d, &v)| if v > T::ZERO { d } else { T::ZERO }),
+                    .map(|(&d, &v)| if v > zero { d } else { zero }),
             );
         } else {
             g.extend_from_slice(grad);
@@ -276,9 +258,9 @@ impl BatchNormBwd {
         let mut sum_gx = vec![0f64; c];
         for (gr, xr) in g.chunks_exact(c).zip(x.chunks_exact(c)) {
             for k in 0..c {
-                let gi = gr[k].f64();
+                let gi = gr[k].to_f64();
                 sum_g[k] += gi;
-                sum_gx[k] += gi * (xr[k].f64() - s.mean[k]);
+                sum_gx[k] += gi * (xr[k].to_f64() - s.mean[k]);
             }
         }
         // dβ = Σ g, dγ = Σ g x̂; dx = γ/σ · (g − dβ/P − x̂ dγ/P) = a g + b x + c0 per channel
@@ -289,9 +271,9 @@ impl BatchNormBwd {
         for k in 0..c {
             let gs = s.gamma[k] * s.inv_std[k];
             let bk = -gs * s.inv_std[k] * dgamma[k] / pf;
-            a.push(T::of(gs));
-            b.push(T::of(bk));
-            c0.push(T::of(-bk * s.mean[k] - gs * dbeta[k] / pf));
+            a.push(T::from_f64(gs));
+            b.push(T::from_f64(bk));
+            c0.push(T::from_f64(-bk * s.mean[k] - gs * dbeta[k] / pf));
         }
         let mut out = Vec::with_capacity((p + 2) * c);
         for (gr, xr) in g.chunks_exact(c).zip(x.chunks_exact(c)) {
@@ -299,8 +281,8 @@ impl BatchNormBwd {
                 out.push(a[k] * gr[k] + b[k] * xr[k] + c0[k]);
             }
         }
-        out.extend(dgamma.iter().map(|&v| T::of(v)));
-        out.extend(dbeta.iter().map(|&v| T::of(v)));
+        out.extend(dgamma.iter().map(|&v| T::from_f64(v)));
+        out.extend(dbeta.iter().map(|&v| T::from_f64(v)));
         out
     }
 }
@@ -326,14 +308,23 @@ impl CustomOp3 for BatchNormBwd {
         let Some(s) = guard.as_ref() else {
             candle_core::bail!("batch norm backward before its forward")
         };
-        let out = match (s1, s2, s3) {
-            (CpuStorage::F32(x), CpuStorage::F32(g), CpuStorage::F32(y)) => {
-                CpuStorage::F32(self.backward(s, slice(x, l1)?, slice(g, l2)?, slice(y, l3)?))
-            }
-            (CpuStorage::F64(x), CpuStorage::F64(g), CpuStorage::F64(y)) => {
-                CpuStorage::F64(self.backward(s, slice(x, l1)?, slice(g, l2)?, slice(y, l3)?))
-            }
-            _ => candle_core::bail!("fused batch norm supports f32 and f64"),
+        check_float(s1.dtype())?;
+        fn run<T: WithDType>(
+            op: &BatchNormBwd,
+            s: &Stats,
+            (s1, l1): (&CpuStorage, &Layout),
+            (s2, l2): (&CpuStorage, &Layout),
+            (s3, l3): (&CpuStorage, &Layout),
+        ) -> candle_core::Result<CpuStorage> {
+            let x = slice(T::cpu_storage_as_slice(s1)?, l1)?;
+            let g = slice(T::cpu_storage_as_slice(s2)?, l2)?;
+            let y = slice(T::cpu_storage_as_slice(s3)?, l3)?;
+            Ok(T::to_cpu_storage_owned(op.backward(s, x, g, y)))
+        }
+        let args = ((s1, l1), (s2, l2), (s3, l3));
+        let out = match s1.dtype() {
+            DType::F32 => run::<f32>(self, s, args.0, args.1, args.2)?,
+            _ => run::<f64>(self, s, args.0, args.1, args.2)?,
         };
         let (p, c) = l1.shape().dims2()?;
         Ok((out, Shape::from((p + 2, c))))

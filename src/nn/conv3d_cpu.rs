@@ -211,10 +211,7 @@ fn bwd_w<T: Elem>(x: &[T], gr: &[T], g: Geo) -> Vec<T> {
 }
 
 fn slice<'a, T>(v: &'a [T], l: &Layout) -> candle_core::Result<&'a [T]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&v[a..b]),
-        None => candle_core::bail!("fused conv3d needs contiguous inputs"),
-    }
+    super::contiguous_slice(v, l, "fused conv3d")
 }
 
 fn geo(xl: &Layout, wl: &Layout) -> candle_core::Result<Geo> {

@@ -23,6 +23,18 @@ pub mod resunet;
 pub mod sparse;
 pub mod torch_import;
 
+/// The contiguous part of a CPU custom op's input `v` under layout `l`; `op` names the op in the error.
+pub(crate) fn contiguous_slice<'a, T>(
+    v: &'a [T],
+    l: &candle_core::Layout,
+    op: &str,
+) -> candle_core::Result<&'a [T]> {
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&v[a..b]),
+        None => candle_core::bail!("{op} needs contiguous inputs"),
+    }
+}
+
 /// The code blocks of `docs/nn.md`, compiled and run as doc tests.
 #[cfg(doctest)]
 #[doc = include_str!("../../docs/nn.md")]

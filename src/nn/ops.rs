@@ -119,6 +119,17 @@ pub fn exp_affine(x: &Tensor, scale: f64, shift: f64) -> Result<Tensor> {
     Ok(x.contiguous()?.apply_op1(ExpAffine { scale, shift })?)
 }
 
+/// `f` of every element, in chunks on rayon's threads.
+fn par_map<T: Copy + Default + Send + Sync>(v: &[T], f: impl Fn(T) -> T + Sync) -> Vec<T> {
+    use rayon::prelude::*;
+    const CHUNK: usize = 1 << 14;
+    let mut out = vec![T::default(); v.len()];
+    out.par_chunks_mut(CHUNK)
+        .zip(v.par_chunks(CHUNK))
+        .for_each(|(o, x)| o.iter_mut().zip(x).for_each(|(o, &x)| *o = f(x)));
+    out
+}
+
 struct ExpAffine {
     scale: f64,
     shift: f64,
@@ -130,36 +141,20 @@ impl CustomOp1 for ExpAffine {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        use rayon::prelude::*;
-        const CHUNK: usize = 1 << 14;
-        let Some((a, b)) = l.contiguous_offsets() else {
-            candle_core::bail!("exp_affine needs a contiguous input")
-        };
+        const OP: &str = "exp_affine";
         let out = match s {
             CpuStorage::F32(v) => {
                 // candle's affine casts its factors to the element type
                 let (m, c) = (self.scale as f32, self.shift as f32);
-                let mut out = vec![0f32; b - a];
-                out.par_chunks_mut(CHUNK)
-                    .zip(v[a..b].par_chunks(CHUNK))
-                    .for_each(|(o, x)| {
-                        o.iter_mut()
-                            .zip(x)
-                            .for_each(|(o, x)| *o = (x * m + c).exp())
-                    });
-                CpuStorage::F32(out)
+                CpuStorage::F32(par_map(super::contiguous_slice(v, l, OP)?, |x| {
+                    (x * m + c).exp()
+                }))
             }
             CpuStorage::F64(v) => {
                 let (m, c) = (self.scale, self.shift);
-                let mut out = vec![0f64; b - a];
-                out.par_chunks_mut(CHUNK)
-                    .zip(v[a..b].par_chunks(CHUNK))
-                    .for_each(|(o, x)| {
-                        o.iter_mut()
-                            .zip(x)
-                            .for_each(|(o, x)| *o = (x * m + c).exp())
-                    });
-                CpuStorage::F64(out)
+                CpuStorage::F64(par_map(super::contiguous_slice(v, l, OP)?, |x| {
+                    (x * m + c).exp()
+                }))
             }
             _ => candle_core::bail!("exp_affine supports f32 and f64"),
         };

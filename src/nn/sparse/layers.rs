@@ -217,21 +217,19 @@ impl SparseBatchNorm {
     }
     /// Normalises `x`'s features; `train` uses and updates batch statistics.
     pub fn forward_t(&self, x: &SparseTensor, train: bool) -> Result<SparseTensor> {
-        if train && x.len() < 2 {
-            return Err(Error::invalid(
-                "sparse batch norm in training needs at least 2 active sites",
-            ));
-        }
-        x.with_features(batch_norm_rows(&self.bn, x.features(), train, false)?)
+        self.normalise(x, train, false)
     }
     /// [`SparseBatchNorm::forward_t`], then a ReLU (one fused op in training on the CPU).
     pub fn forward_relu_t(&self, x: &SparseTensor, train: bool) -> Result<SparseTensor> {
+        self.normalise(x, train, true)
+    }
+    fn normalise(&self, x: &SparseTensor, train: bool, relu: bool) -> Result<SparseTensor> {
         if train && x.len() < 2 {
             return Err(Error::invalid(
                 "sparse batch norm in training needs at least 2 active sites",
             ));
         }
-        x.with_features(batch_norm_rows(&self.bn, x.features(), train, true)?)
+        x.with_features(batch_norm_rows(&self.bn, x.features(), train, relu)?)
     }
     /// The underlying candle BatchNorm (running statistics).
     pub fn inner(&self) -> &candle_nn::BatchNorm {

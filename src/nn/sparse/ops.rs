@@ -406,10 +406,7 @@ fn fused_pair_outer<T: Elem>(
 }
 
 fn contiguous_slice<'a, T>(v: &'a [T], l: &Layout) -> candle_core::Result<&'a [T]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&v[a..b]),
-        None => candle_core::bail!("fused sparse conv needs contiguous inputs"),
-    }
+    crate::nn::contiguous_slice(v, l, "fused sparse conv")
 }
 
 /// Fused CPU sparse conv (forward and backward on the same kernel map).
